@@ -1,0 +1,30 @@
+# The kit's commands. Each target sets up .venv first (only when environment.txt changed).
+PY      := .venv/bin/python
+STAMP   := .venv/.env-stamp
+export UNILDR_FAST ?= 0
+
+.PHONY: setup lab test reproduce lint
+
+$(STAMP): environment.txt pyproject.toml
+	test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r environment.txt
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+## The main job: JupyterLab on notebooks/, bound to 127.0.0.1.
+lab: $(STAMP)
+	.venv/bin/jupyter lab --ip=127.0.0.1 --no-browser --notebook-dir=notebooks
+
+## The whole test suite: unit tests, then every notebook with nbval in fast mode.
+test: $(STAMP)
+	$(PY) -m ruff check .
+	UNILDR_FAST=1 $(PY) -m pytest tests notebooks --nbval-lax --nbval-current-env -p no:cacheprovider --durations=15
+
+## The headless main job: every ablation, three seeds, figures/ and results tables.
+reproduce: $(STAMP)
+	$(PY) -m unildr_lab reproduce
+
+lint: $(STAMP)
+	$(PY) -m ruff check .

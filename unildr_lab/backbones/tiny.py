@@ -1,0 +1,159 @@
+"""``tiny``: a small pre-norm transformer of the kit's own (SPEC §5), read top-down.
+
+RMSNorm -> attention with rotary positions (RoPE) over an explicit boolean mask ->
+RMSNorm -> SwiGLU MLP, ``num_layers`` times, then a final RMSNorm. With
+``n_experts = 2`` every layer holds two sets of weights (reasoning and action
+expert) and tokens are routed by ``expert_ids``; attention is computed over all
+tokens together: the mixture-of-transformers of the paper's VLA backbone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .base import KVCache, check_inputs
+
+
+@dataclass
+class TinyConfig:
+    hidden_size: int = 128
+    num_layers: int = 4
+    num_heads: int = 4
+    mlp_ratio: float = 2.75
+    max_positions: int = 1024
+    rope_theta: float = 10000.0
+    n_experts: int = 1          # 2 = mixture-of-transformers (reasoning, action)
+
+    def __post_init__(self):
+        for name in ("hidden_size", "num_layers", "num_heads", "max_positions", "n_experts"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"TinyConfig.{name} must be a positive integer, got {v!r}")
+        if self.hidden_size % self.num_heads or (self.hidden_size // self.num_heads) % 2:
+            raise ValueError(f"TinyConfig.hidden_size={self.hidden_size} must split into "
+                             f"num_heads={self.num_heads} heads of even width")
+        if self.n_experts > 2:
+            raise ValueError("TinyConfig.n_experts must be 1 or 2 (reasoning, action)")
+
+
+class RMSNorm(nn.Module):
+    def __init__(self, dim: int, eps: float = 1e-6):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.weight * x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps)
+
+
+def rope(x: Tensor, positions: Tensor, theta: float) -> Tensor:
+    """Rotate channel pairs of ``x`` (B, H, L, hd) by angles ``positions (B, L) * freq``."""
+    hd = x.shape[-1]
+    freq = theta ** (-torch.arange(0, hd, 2, device=x.device, dtype=torch.float32) / hd)  # (hd/2,)
+    ang = positions.float()[:, None, :, None] * freq                                      # (B,1,L,hd/2)
+    cos, sin = ang.cos().to(x.dtype), ang.sin().to(x.dtype)
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    out = torch.stack((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1)                # (B,H,L,hd/2,2)
+    return out.flatten(-2)
+
+
+class Expert(nn.Module):
+    """The per-expert weights of one layer: norms, qkv and output projection, MLP."""
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        D, M = cfg.hidden_size, int(cfg.mlp_ratio * cfg.hidden_size)
+        self.norm1, self.norm2 = RMSNorm(D), RMSNorm(D)
+        self.qkv = nn.Linear(D, 3 * D, bias=False)
+        self.proj = nn.Linear(D, D, bias=False)
+        self.gate_up = nn.Linear(D, 2 * M, bias=False)
+        self.down = nn.Linear(M, D, bias=False)
+
+    def mlp(self, x: Tensor) -> Tensor:
+        gate, up = self.gate_up(self.norm2(x)).chunk(2, dim=-1)
+        return self.down(F.silu(gate) * up)
+
+
+def _route(x: Tensor, expert_ids: Tensor | None, n: int, fn) -> Tensor:
+    """Apply ``fn(e, tokens)`` to the tokens of each expert e; x (B, L, *) -> (B, L, *')."""
+    if n == 1 or expert_ids is None:
+        return fn(0, x)
+    flat = x.reshape(-1, x.shape[-1])                       # (B*L, D)
+    ids = expert_ids.reshape(-1)
+    out = None
+    for e in range(n):
+        sel = (ids == e).nonzero(as_tuple=True)[0]
+        if sel.numel() == 0:
+            continue
+        y = fn(e, flat[sel])
+        if out is None:
+            out = flat.new_zeros(flat.shape[0], y.shape[-1])
+        out[sel] = y
+    return out.reshape(*x.shape[:-1], -1)
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.experts = nn.ModuleList(Expert(cfg) for _ in range(cfg.n_experts))
+
+    def forward(self, x: Tensor, mask: Tensor, positions: Tensor, expert_ids: Tensor | None,
+                past: tuple[Tensor, Tensor] | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        B, L, D = x.shape
+        H = self.cfg.num_heads
+        n = self.cfg.n_experts
+        qkv = _route(x, expert_ids, n, lambda e, t: self.experts[e].qkv(self.experts[e].norm1(t)))
+        q, k, v = qkv.view(B, L, 3, H, D // H).permute(2, 0, 3, 1, 4)        # each (B, H, L, hd)
+        q, k = rope(q, positions, self.cfg.rope_theta), rope(k, positions, self.cfg.rope_theta)
+        if past is not None:
+            k, v = torch.cat((past[0], k), dim=2), torch.cat((past[1], v), dim=2)  # (B,H,Lp+L,hd)
+        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None])   # (B, H, L, hd)
+        att = att.transpose(1, 2).reshape(B, L, D)
+        x = x + _route(att, expert_ids, n, lambda e, t: self.experts[e].proj(t))
+        x = x + _route(x, expert_ids, n, lambda e, t: self.experts[e].mlp(t))
+        return x, (k, v)
+
+
+class TinyTransformer(nn.Module):
+    """The kit's own backbone; implements the protocol of :mod:`unildr_lab.backbones.base`."""
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.hidden_size = cfg.hidden_size
+        self.max_positions = cfg.max_positions
+        self.n_experts = cfg.n_experts
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.num_layers))
+        self.norms = nn.ModuleList(RMSNorm(cfg.hidden_size) for _ in range(cfg.n_experts))
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m: nn.Module):
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+
+    def new_cache(self) -> KVCache:
+        return KVCache()
+
+    def forward(self, inputs_embeds: Tensor, attn_mask: Tensor, position_ids: Tensor | None = None,
+                expert_ids: Tensor | None = None, cache: KVCache | None = None,
+                update_cache: bool = True) -> Tensor:
+        past_len = cache.length if cache is not None else 0
+        mask, positions = check_inputs(inputs_embeds, attn_mask, self.hidden_size,
+                                       self.max_positions, position_ids, past_len)
+        if expert_ids is not None and expert_ids.dim() == 1:
+            expert_ids = expert_ids.unsqueeze(0).expand(inputs_embeds.shape[0], -1)
+        x = inputs_embeds
+        new_layers = []
+        for i, block in enumerate(self.blocks):
+            past = cache.layers[i] if cache is not None and cache.layers else None
+            x, kv = block(x, mask, positions, expert_ids, past)
+            new_layers.append(kv)
+        if cache is not None and update_cache:
+            cache.layers = new_layers
+        return _route(x, expert_ids, self.n_experts, lambda e, t: self.norms[e](t))

@@ -1,0 +1,148 @@
+"""The reasoning chain of SPEC §3.1: task input ``x``, teacher steps ``s_i``, output ``y``.
+
+A training example is ``(x, steps, y)``:
+
+* ``x`` is a list of :class:`Piece` (image patches, question tokens, point-cloud
+  tokens, robot state), concatenated in order;
+* ``steps`` is the teacher chain ``s_1 .. s_K`` (``K >= 0``), each a :class:`Step`
+  with a modality, the features the encoder reads (``s_i``) and the fixed
+  supervision target (``s_i^GT``);
+* ``y`` is a :class:`Piece` of modality ``"text"`` (answer tokens) or ``"action"``
+  (a chunk of 7-D actions).
+
+Text data are int64 token ids of shape ``(T,)``; continuous data are float32
+features of shape ``(T, F_m)`` where ``F_m`` is the modality's feature width.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+MODALITIES = ("text", "image", "pointcloud", "state")
+CONTINUOUS = ("image", "pointcloud", "state")
+OUTPUTS = ("text", "action")
+
+
+class ChainError(ValueError):
+    """A chain, step or piece that the model cannot consume; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class Piece:
+    """One contiguous segment of the task input or the output.
+
+    modality: one of MODALITIES (inputs) or OUTPUTS (outputs).
+    data:     text/answer -> (T,) int64 token ids; continuous -> (T, F_m) float32.
+    """
+
+    modality: str
+    data: Tensor
+
+    @property
+    def length(self) -> int:
+        return int(self.data.shape[0])
+
+
+@dataclass(frozen=True)
+class Step:
+    """One teacher reasoning step s_i with its supervision target s_i^GT.
+
+    features: what the latent encoder reads; (T,) ids for text, (T, F_m) otherwise.
+    target:   s_i^GT; defaults to ``features`` (text: the same tokens, teacher
+              forced; continuous: the frozen teacher features).
+    """
+
+    modality: str
+    features: Tensor
+    target: Tensor | None = None
+
+    @property
+    def gt(self) -> Tensor:
+        return self.features if self.target is None else self.target
+
+
+@dataclass
+class Example:
+    """``(x, steps, y)`` of SPEC §3.1; ``meta`` carries task facts (hop count, task family, ...)."""
+
+    inputs: list[Piece]
+    steps: list[Step]
+    output: Piece
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.steps)
+
+
+def _check_tensor(where: str, modality: str, t: Tensor, feature_dims: dict[str, int],
+                  vocab_size: int | None) -> None:
+    if not isinstance(t, Tensor):
+        raise ChainError(f"{where}: data must be a torch.Tensor, got {type(t).__name__}")
+    if t.shape[0] == 0:
+        raise ChainError(f"{where}: empty {modality} segment (length 0)")
+    if modality == "text":
+        if t.dim() != 1 or t.dtype not in (torch.int64, torch.int32):
+            raise ChainError(f"{where}: text must be a 1-D integer tensor of token ids, "
+                             f"got shape {tuple(t.shape)} dtype {t.dtype}")
+        if vocab_size is not None and (int(t.min()) < 0 or int(t.max()) >= vocab_size):
+            raise ChainError(f"{where}: token id out of range [0, {vocab_size})")
+        return
+    if t.dim() != 2:
+        raise ChainError(f"{where}: {modality} features must be 2-D (T, F), got shape {tuple(t.shape)}")
+    want = feature_dims.get(modality)
+    if want is None:
+        raise ChainError(f"{where}: the model has no feature width for modality '{modality}' "
+                         f"(configured: {sorted(feature_dims)})")
+    if t.shape[1] != want:
+        raise ChainError(f"{where}: {modality} features have width {t.shape[1]}, "
+                         f"the model expects {want}")
+    if not torch.isfinite(t).all():
+        raise ChainError(f"{where}: {modality} features contain NaN or inf")
+
+
+def validate_example(ex: Example, feature_dims: dict[str, int], vocab_size: int | None = None,
+                     max_steps: int | None = None, action_dim: int | None = None) -> None:
+    """Raise :class:`ChainError` naming the first problem of ``ex``; return None if it is usable."""
+    if not ex.inputs:
+        raise ChainError("example has an empty task input x")
+    for j, p in enumerate(ex.inputs):
+        if p.modality not in MODALITIES:
+            raise ChainError(f"input piece {j}: unknown modality '{p.modality}' "
+                             f"(allowed: {', '.join(MODALITIES)})")
+        _check_tensor(f"input piece {j}", p.modality, p.data, feature_dims, vocab_size)
+    if max_steps is not None and ex.n_steps > max_steps:
+        raise ChainError(f"chain has {ex.n_steps} steps, more than max_blocks={max_steps}")
+    for i, s in enumerate(ex.steps, start=1):
+        if s.modality not in MODALITIES:
+            raise ChainError(f"step {i}: unknown modality '{s.modality}' "
+                             f"(allowed: {', '.join(MODALITIES)})")
+        _check_tensor(f"step {i} features", s.modality, s.features, feature_dims, vocab_size)
+        _check_tensor(f"step {i} target", s.modality, s.gt, feature_dims, vocab_size)
+    y = ex.output
+    if y.modality not in OUTPUTS:
+        raise ChainError(f"output: unknown modality '{y.modality}' (allowed: {', '.join(OUTPUTS)})")
+    if y.modality == "text":
+        _check_tensor("output", "text", y.data, feature_dims, vocab_size)
+    else:
+        a = y.data
+        if a.dim() != 2 or (action_dim is not None and a.shape[1] != action_dim):
+            raise ChainError(f"output: actions must have shape (H, {action_dim}), got {tuple(a.shape)}")
+        if not torch.isfinite(a).all():
+            raise ChainError("output: actions contain NaN or inf")
+
+
+def finite_or_raise(name: str, x: Tensor) -> Tensor:
+    """Return ``x`` if every entry is finite, else raise naming ``name``."""
+    if not torch.isfinite(x).all():
+        bad = int((~torch.isfinite(x)).sum())
+        raise ChainError(f"{name}: {bad} NaN/inf value(s)")
+    return x
+
+
+def ceil_div(a: int, b: int) -> int:
+    return int(math.ceil(a / b))

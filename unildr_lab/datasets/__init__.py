@@ -1,0 +1,25 @@
+"""Loaders for real data layouts; they read local paths only, never the network.
+
+``zebra_cot``: Zebra-CoT Parquet rows -> chains of interleaved text and image steps
+(SPEC §4), plus a writer for small files in the same layout, for tests and notebooks.
+"""
+
+from unildr_lab.datasets.zebra_cot import (
+    ReadStats,
+    ZebraCoTError,
+    ZebraRow,
+    read_zebra_cot,
+    row_to_example,
+    sample_rows,
+    write_zebra_cot_sample,
+)
+
+__all__ = [
+    "ReadStats",
+    "ZebraCoTError",
+    "ZebraRow",
+    "read_zebra_cot",
+    "row_to_example",
+    "sample_rows",
+    "write_zebra_cot_sample",
+]

@@ -1,0 +1,393 @@
+"""Read the Zebra-CoT layout (SPEC §4) into the kit's chain ``(x, s_1..s_K, y)``.
+
+A Zebra-CoT file is Parquet whose rows have the columns
+
+    Question              str; may reference problem images inline
+    Text Reasoning Trace  str; steps marked ``THOUGHT 1:``, ``THOUGHT 2:``, ...
+    Final Answer          str
+    problem_image_k       {bytes: binary, path: string} or null, k = 1..N
+    reasoning_image_k     {bytes: binary, path: string} or null, k = 1..N
+
+and the text references an image as ``<image_start>[reasoning_image_2]<image_end>``.
+
+:func:`read_zebra_cot` yields one :class:`ZebraRow` per record (markers cut out of
+the text, images decoded with PIL); :func:`row_to_example` turns a row into an
+:class:`~unildr_lab.chain.Example` whose teacher steps interleave text and images.
+:func:`write_zebra_cot_sample` and :func:`sample_rows` write a small file in the same
+layout, so the loader is tested, and demoed, without the real data. Real data is only
+ever opened from a local path: nothing here touches the network.
+"""
+
+from __future__ import annotations
+
+import io
+import random
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from PIL import Image, ImageDraw
+from torch import Tensor
+
+from unildr_lab.chain import Example, Piece, Step
+
+REQUIRED = ("Question", "Text Reasoning Trace", "Final Answer")
+IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+_IMAGE_COLUMN = re.compile(r"(problem|reasoning)_image_(\d+)")
+_IMAGE_MARKER = re.compile(r"<image_start>\s*\[([^\]]*)\]\s*<image_end>")
+_THOUGHT = re.compile(r"THOUGHT\s*\d+\s*:")
+
+
+class ZebraCoTError(ValueError):
+    """A Zebra-CoT file or row the loader cannot use; the message names file, row and problem."""
+
+    def __init__(self, problem: str, source: str | Path | None = None, row: int | None = None):
+        self.problem, self.source, self.row = problem, source, row
+        where = [str(source)] if source is not None else []
+        if row is not None:
+            where.append(f"row {row}")
+        super().__init__(f"{', '.join(where)}: {problem}" if where else problem)
+
+
+@dataclass
+class ZebraRow:
+    """One Zebra-CoT record, decoded.
+
+    index:          row number in ``source`` (0-based).
+    question:       the question with its image markers removed.
+    problem_images: PIL images, in the order the question references them, then any
+                    other non-null ``problem_image_k`` in column order.
+    steps:          ``("text", str)`` / ``("image", PIL.Image)`` in trace order; each
+                    THOUGHT's text is split at its image markers, empty fragments dropped.
+    answer:         the final answer.
+    source:         the Parquet file the row came from.
+    """
+
+    index: int
+    question: str
+    problem_images: list[Image.Image]
+    steps: list[tuple[str, str | Image.Image]]
+    answer: str
+    source: Path
+
+
+@dataclass
+class ReadStats:
+    """Filled in by :func:`read_zebra_cot`: rows yielded, and the errors of rows skipped."""
+
+    read: int = 0
+    errors: list[ZebraCoTError] = field(default_factory=list)
+
+    @property
+    def skipped(self) -> int:
+        return len(self.errors)
+
+
+# --- parsing one record -----------------------------------------------------------------
+
+
+def split_markers(text: str) -> list[tuple[str, str]]:
+    """'see <image_start>[problem_image_1]<image_end> here' ->
+    [("text", "see"), ("ref", "problem_image_1"), ("text", "here")]; blank text dropped."""
+    parts = _IMAGE_MARKER.split(text)  # text, name, text, name, ..., text
+    out = []
+    for j, part in enumerate(parts):
+        if j % 2:
+            out.append(("ref", part.strip()))
+        elif part.strip():
+            out.append(("text", part.strip()))
+    return out
+
+
+def _decode(cell, name: str, bad: Callable[[str], ZebraCoTError]) -> Image.Image | None:
+    """An image cell ({bytes, path} struct, raw bytes or null) -> PIL image, or None if null."""
+    data = cell.get("bytes") if isinstance(cell, dict) else cell
+    if data is None:  # a struct with a path but no bytes counts as null: we open no paths
+        return None
+    if not isinstance(data, bytes | bytearray):
+        raise bad(f"{name} holds {type(data).__name__}, expected image bytes")
+    try:
+        img = Image.open(io.BytesIO(data))
+        img.load()  # Image.open is lazy; force the decode so bad bytes fail here
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        raise bad(f"{name} could not be decoded as an image ({type(e).__name__}: {e})") from e
+    return img
+
+
+def parse_record(record: dict, index: int, source: str | Path) -> ZebraRow:
+    """One Parquet record (column -> value) -> :class:`ZebraRow`; raises ZebraCoTError."""
+
+    def bad(problem: str) -> ZebraCoTError:
+        return ZebraCoTError(problem, source, index)
+
+    def text(column: str) -> str:
+        value = record.get(column)
+        if not isinstance(value, str):
+            got = "null" if value is None else type(value).__name__
+            raise bad(f"{column} is {got}, expected a string")
+        return value
+
+    decoded: dict[str, Image.Image | None] = {}
+
+    def image(name: str) -> Image.Image:
+        if not _IMAGE_COLUMN.fullmatch(name):
+            raise bad(f"references [{name}], which is not problem_image_k or reasoning_image_k")
+        if name not in record:
+            raise bad(f"references {name}, but the file has no column {name}")
+        if name not in decoded:
+            decoded[name] = _decode(record[name], name, bad)
+        if decoded[name] is None:
+            raise bad(f"references {name}, which is null")
+        return decoded[name]
+
+    question = split_markers(text("Question"))
+    refs = list(dict.fromkeys(v for kind, v in question if kind == "ref"))
+    for name in refs:
+        if name.startswith("reasoning_image_"):
+            raise bad(f"Question references {name}; only problem images belong in the question")
+    problem_images = [image(name) for name in refs]
+    others = sorted((int(m[2]), m[0]) for c in record
+                    if (m := _IMAGE_COLUMN.fullmatch(c)) and m[1] == "problem" and c not in refs)
+    for _, name in others:
+        if (img := _decode(record[name], name, bad)) is not None:
+            problem_images.append(img)
+
+    trace = text("Text Reasoning Trace")
+    if not trace.strip():
+        raise bad("Text Reasoning Trace is empty")
+    thoughts = _THOUGHT.split(trace)  # [text before THOUGHT 1, body 1, body 2, ...]
+    if len(thoughts) == 1:
+        raise bad("Text Reasoning Trace has no 'THOUGHT n:' markers")
+    steps: list[tuple[str, str | Image.Image]] = []
+    for body in thoughts:  # text before the first marker is kept too, rather than lost
+        for kind, value in split_markers(body):
+            steps.append(("text", value) if kind == "text" else ("image", image(value)))
+
+    return ZebraRow(index=index, question=" ".join(v for kind, v in question if kind == "text"),
+                    problem_images=problem_images, steps=steps,
+                    answer=text("Final Answer").strip(), source=Path(source))
+
+
+# --- reading files ----------------------------------------------------------------------
+
+
+def parquet_files(path: str | Path) -> list[Path]:
+    """A Parquet file -> [it]; a folder -> its ``*.parquet`` files (any depth), sorted."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"Zebra-CoT path does not exist: {path}")
+    if not p.is_dir():
+        return [p]
+    files = sorted(f for f in p.rglob("*.parquet") if f.is_file())
+    if not files:
+        raise FileNotFoundError(f"no *.parquet files under {p}")
+    return files
+
+
+def _records(file: Path, batch_size: int) -> Iterator[tuple[int, dict]]:
+    # A Python file object, never a path string: pyarrow would resolve 's3://...' itself.
+    with open(file, "rb") as fh:
+        try:
+            pf = pq.ParquetFile(fh)
+        except (pa.ArrowException, OSError) as e:
+            raise ZebraCoTError(f"not a readable Parquet file ({e})", file) from e
+        names = pf.schema_arrow.names
+        missing = [c for c in REQUIRED if c not in names]
+        if missing:
+            raise ZebraCoTError(f"missing required column(s) {missing}; the file has {names}",
+                                file)
+        columns = [*REQUIRED, *(n for n in names if _IMAGE_COLUMN.fullmatch(n))]
+        index = 0
+        for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+            for record in batch.to_pylist():
+                yield index, record
+                index += 1
+
+
+def read_zebra_cot(path: str | Path, limit: int | None = None, *, skip_bad: bool = False,
+                   stats: ReadStats | None = None, batch_size: int = 64) -> Iterator[ZebraRow]:
+    """Yield the rows of a local Zebra-CoT Parquet file, or of every file in a folder.
+
+    limit:      stop after this many rows (over all files); None reads everything.
+    skip_bad:   skip rows that raise :class:`ZebraCoTError` and record them in ``stats``
+                (file-level problems, such as a missing column, always raise).
+    stats:      a :class:`ReadStats` to fill in; pass one to see what was skipped.
+    batch_size: rows decoded per Parquet batch, so huge files are never loaded whole.
+
+    A missing path raises FileNotFoundError now, not at the first ``next``.
+    """
+    if limit is not None and limit < 0:
+        raise ValueError(f"limit must be None or >= 0, got {limit}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    files = parquet_files(path)
+    return _read(files, limit, skip_bad, stats if stats is not None else ReadStats(), batch_size)
+
+
+def _read(files: list[Path], limit: int | None, skip_bad: bool, stats: ReadStats,
+          batch_size: int) -> Iterator[ZebraRow]:
+    n = 0
+    for file in files:
+        if limit is not None and n >= limit:
+            return
+        for index, record in _records(file, batch_size):
+            try:
+                row = parse_record(record, index, file)
+            except ZebraCoTError as e:
+                if not skip_bad:
+                    raise
+                stats.errors.append(e)
+                continue
+            n += 1
+            stats.read += 1
+            yield row
+            if limit is not None and n >= limit:
+                return
+
+
+# --- a row as the kit's chain -----------------------------------------------------------
+
+
+def row_to_example(row: ZebraRow, tokenize: Callable[[str], Tensor],
+                   encode_image: Callable[[Image.Image], Tensor],
+                   max_steps: int | None = None) -> Example:
+    """A :class:`ZebraRow` -> ``Example(x, steps, y)`` of SPEC §3.1.
+
+    tokenize:     str -> (T,) int64 token ids.
+    encode_image: PIL image -> (T, F) float32 features (a frozen image encoder).
+
+    x     = [Piece("image", (T, F)) per problem image] + [Piece("text", question ids)]
+    steps = [Step("text", (T,)) | Step("image", (T, F))] in trace order
+    y     = Piece("text", answer ids);  meta = {"index", "source"}
+    """
+
+    def bad(problem: str) -> ZebraCoTError:
+        return ZebraCoTError(problem, row.source, row.index)
+
+    def encoded(t, modality: str, what: str) -> Tensor:
+        dims = 1 if modality == "text" else 2
+        if not isinstance(t, Tensor) or t.dim() != dims or t.shape[0] == 0:
+            fn = "tokenize" if modality == "text" else "encode_image"
+            got = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+            raise bad(f"{what}: {fn} returned {got}, expected a non-empty {dims}-D tensor")
+        return t
+
+    if not row.steps:
+        raise bad("the reasoning chain is empty (no text or image in any THOUGHT)")
+    if max_steps is not None and len(row.steps) > max_steps:
+        raise bad(f"the chain has {len(row.steps)} steps, more than max_steps={max_steps}")
+    inputs = [Piece("image", encoded(encode_image(img), "image", f"problem image {j + 1}"))
+              for j, img in enumerate(row.problem_images)]
+    if row.question:
+        inputs.append(Piece("text", encoded(tokenize(row.question), "text", "question")))
+    if not inputs:
+        raise bad("the task input x is empty (no question text and no problem image)")
+    steps = [Step(kind, encoded(tokenize(v) if kind == "text" else encode_image(v), kind,
+                                f"step {i}"))
+             for i, (kind, v) in enumerate(row.steps, start=1)]
+    answer = encoded(tokenize(row.answer), "text", "answer")
+    return Example(inputs, steps, Piece("text", answer),
+                   meta={"index": row.index, "source": str(row.source)})
+
+
+# --- writing files in the same layout ---------------------------------------------------
+
+
+def _column_order(name: str) -> tuple:
+    if name in REQUIRED:
+        return (0, REQUIRED.index(name))
+    if m := _IMAGE_COLUMN.fullmatch(name):
+        return (1 if m[1] == "problem" else 2, int(m[2]))
+    return (3, name)
+
+
+def _image_cell(value, name: str) -> dict | None:
+    if value is None or isinstance(value, dict):
+        return value
+    if isinstance(value, bytes | bytearray):  # raw bytes, written as given (tests: bad bytes)
+        return {"bytes": bytes(value), "path": None}
+    if isinstance(value, Image.Image):
+        buf = io.BytesIO()
+        value.save(buf, format="PNG")
+        return {"bytes": buf.getvalue(), "path": f"{name}.png"}
+    raise TypeError(f"{name}: expected a PIL image, bytes or None, got {type(value).__name__}")
+
+
+def write_zebra_cot_sample(path: str | Path, rows: list[dict],
+                           row_group_size: int | None = None) -> Path:
+    """Write ``rows`` (column -> value) as a Zebra-CoT Parquet file; return its path.
+
+    The columns are the union of the rows' keys (a key a row lacks is null there), so
+    leaving a key out of every row writes a file without that column. Image columns
+    take PIL images (stored as PNG ``{bytes, path}`` structs), raw bytes or None.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = sorted(dict.fromkeys(k for r in rows for k in r) or REQUIRED, key=_column_order)
+    table = {}
+    for name in names:
+        values = [r.get(name) for r in rows]
+        if _IMAGE_COLUMN.fullmatch(name):
+            table[name] = pa.array([_image_cell(v, name) for v in values], type=IMAGE_STRUCT)
+        else:
+            table[name] = pa.array(values, type=pa.string() if name in REQUIRED else None)
+    pq.write_table(pa.table(table), path, row_group_size=row_group_size)
+    return path
+
+
+COLOURS = {"red": (220, 40, 40), "green": (40, 170, 60), "blue": (50, 80, 220),
+           "yellow": (230, 200, 40), "purple": (140, 60, 180)}
+
+
+def sample_rows(n: int = 4, seed: int = 0) -> list[dict]:
+    """``n`` synthetic rows, "which colour is the largest square?", with 2-4 thoughts.
+
+    Each row has a 48x48 ``problem_image_1`` with three squares; rows with three or more
+    thoughts outline the largest square (``reasoning_image_1``), rows with four also crop
+    it (``reasoning_image_2``). Deterministic given ``seed``.
+    """
+    rng = random.Random(seed)
+    rows = []
+    for _ in range(n):
+        names = rng.sample(sorted(COLOURS), 3)
+        sizes = rng.sample([6, 8, 10, 12, 14], 3)
+        boxes = []  # one square per 16-pixel column, so they never overlap
+        for col, s in enumerate(sizes):
+            x, y = col * 16 + 1, rng.randrange(0, 48 - s)
+            boxes.append((x, y, x + s - 1, y + s - 1))
+        scene = Image.new("RGB", (48, 48), (0, 0, 0))
+        draw = ImageDraw.Draw(scene)
+        for name, box in zip(names, boxes, strict=True):
+            draw.rectangle(box, fill=COLOURS[name])
+        big = max(range(3), key=lambda j: sizes[j])
+        colour, box = names[big], boxes[big]
+        outlined = scene.copy()
+        x0, y0, x1, y1 = box
+        ImageDraw.Draw(outlined).rectangle((x0 - 1, y0 - 1, x1 + 1, y1 + 1), outline="white")
+        crop = scene.crop((x0, y0, x1 + 1, y1 + 1)).resize((16, 16), Image.NEAREST)
+
+        k = rng.randint(2, 4)
+        thoughts = [f"The image shows three squares: {', '.join(names)}."]
+        row = {"Question": "Which colour is the largest square? "
+                           "<image_start>[problem_image_1]<image_end>",
+               "problem_image_1": scene, "reasoning_image_1": None, "reasoning_image_2": None}
+        if k == 2:
+            thoughts.append(f"The {colour} square is the largest, {sizes[big]} pixels wide.")
+        else:
+            thoughts.append("I outline the largest square. "
+                            "<image_start>[reasoning_image_1]<image_end>")
+            thoughts.append(f"Its side is {sizes[big]} pixels, more than the others.")
+            row["reasoning_image_1"] = outlined
+        if k == 4:
+            thoughts.append("I crop it to read the colour. "
+                            f"<image_start>[reasoning_image_2]<image_end> It is {colour}.")
+            row["reasoning_image_2"] = crop
+        row["Text Reasoning Trace"] = " ".join(f"THOUGHT {i}: {t}"
+                                               for i, t in enumerate(thoughts, start=1))
+        row["Final Answer"] = colour
+        rows.append(row)
+    return rows

@@ -1,0 +1,85 @@
+"""Latent generators: how the reasoner learns to produce the next thought block (SPEC §3.4).
+
+Each generator is a small strategy object; the model never tests which one it has.
+
+* :class:`FlowGenerator` (the method, paper Eq. 4): the noisy block is
+  ``z_i^t = (1 - t) eps_i + t sg(z_i*)``, the network predicts the velocity, the loss is
+  ``||v_hat_i - sg(z_i* - eps_i)||^2``, and sampling integrates ``dz/dt = v`` from
+  ``t = 0`` to ``1`` (one trajectory, no guidance).
+* :class:`RegressionGenerator` (``l2`` / ``cosine`` ablations, App. B.3): the block
+  positions get a fixed input (zeros at ``t = 0``) and the network predicts the clean block
+  directly, trained with squared L2 or ``1 - cos``; sampling is one forward pass.
+
+``predict(z (N, Q, d), t (N,)) -> (N, Q, d)`` is the only thing a generator knows of the
+network (as in facebookresearch/flow_matching: the method never sees the model).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from . import flow
+
+
+@dataclass
+class NoisyBlocks:
+    """Training inputs and targets of the noisy positions; all (N, Q, d) except t (N,)."""
+
+    z_in: Tensor
+    t: Tensor
+    target: Tensor
+
+
+Predict = Callable[[Tensor, Tensor], Tensor]
+
+
+class FlowGenerator:
+    name = "flow"
+
+    def training_inputs(self, z_star: Tensor) -> NoisyBlocks:
+        z_star = z_star.detach()                                          # sg(z*)
+        eps = torch.randn_like(z_star)                                    # eps_i ~ N(0, I)
+        t = torch.rand(z_star.shape[0], device=z_star.device, dtype=z_star.dtype)  # t_i ~ U[0,1]
+        return NoisyBlocks(flow.interpolate(eps, z_star, t), t, flow.velocity_target(eps, z_star))
+
+    def loss(self, pred: Tensor, target: Tensor) -> Tensor:
+        return F.mse_loss(pred.float(), target.float())
+
+    def sample(self, predict: Predict, noise: Tensor, steps: int, method: str,
+               return_trajectory: bool = False) -> Tensor:
+        return flow.integrate(predict, noise, steps, method, return_trajectory)
+
+
+class RegressionGenerator:
+    def __init__(self, name: str):
+        if name not in ("l2", "cosine"):
+            raise ValueError(f"regression generator must be 'l2' or 'cosine', got {name!r}")
+        self.name = name
+
+    def training_inputs(self, z_star: Tensor) -> NoisyBlocks:
+        z_star = z_star.detach()
+        N = z_star.shape[0]
+        return NoisyBlocks(torch.zeros_like(z_star), z_star.new_zeros(N), z_star)
+
+    def loss(self, pred: Tensor, target: Tensor) -> Tensor:
+        if self.name == "l2":
+            return F.mse_loss(pred.float(), target.float())
+        return (1 - F.cosine_similarity(pred.float(), target.float(), dim=-1)).mean()
+
+    def sample(self, predict: Predict, noise: Tensor, steps: int, method: str,
+               return_trajectory: bool = False) -> Tensor:
+        z0 = torch.zeros_like(noise)
+        z = predict(z0, noise.new_zeros(noise.shape[0]))
+        if self.name == "cosine":  # cosine fixes only the direction: put it on the latent sphere
+            z = F.normalize(z, dim=-1) * math.sqrt(z.shape[-1])
+        return torch.stack((z0, z)) if return_trajectory else z
+
+
+def make_generator(name: str):
+    return FlowGenerator() if name == "flow" else RegressionGenerator(name)

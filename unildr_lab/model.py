@@ -1,0 +1,305 @@
+"""``UniLaDiR``: the encoder, the reasoner and the output heads on one shared backbone (paper §3).
+
+Training (:meth:`UniLaDiR.loss`) runs the three packed passes of SPEC §3.2:
+
+1. latent encoding ``[s_1; q; ...; s_K; q] -> z_i*``            (:mod:`.encoder`)
+2. continuation ``[x; z_1*; s_2; z_2*; ...; z_K*; y]``         -> ``L_cont``, ``L_out``, stop CE
+3. diffusion ``[x; z_1^t; z_1*; ...; z_K^t; z_K*]``            -> ``L_diff``
+
+and returns :class:`LossTerms` with ``total = cont + lambda_y * out + lambda_stop * stop +
+lambda * diff`` (paper Eq. 3 and 5). Token losses are means over tokens (and over feature
+dimensions for continuous targets), so ``lambda`` weighs comparable quantities whatever K is;
+the paper writes sums over blocks, which only rescales the terms.
+
+Inference (:meth:`UniLaDiR.generate`) lives in :mod:`.sampler`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from . import flow
+from .backbones import build_backbone
+from .chain import Example, validate_example
+from .config import UniLaDiRConfig
+from .embed import Embedder
+from .encoder import LatentEncoder
+from .generators import make_generator
+from .heads import Heads
+from .masks import continuation_mask, diffusion_mask, prefix_mask, reconstruction_mask
+from .packing import Canvas, Packed
+from .vocab import EOT
+
+
+@dataclass
+class LossTerms:
+    """Scalar loss terms of one batch (paper Eq. 3-5)."""
+
+    cont: Tensor    # sum_i l(s_hat_i, s_i^GT), token mean
+    out: Tensor     # L_out (answer CE or action flow matching)
+    stop: Tensor    # <bot>/<eot> CE at the end of x and of each clean block
+    diff: Tensor    # L_diff (or the l2 / cosine regression loss)
+    total: Tensor
+
+    def floats(self) -> dict[str, float]:
+        return {k: float(getattr(self, k)) for k in ("cont", "out", "stop", "diff", "total")}
+
+
+def output_length(cfg: UniLaDiRConfig, ex: Example) -> int:
+    """Length of the y stream: ``[<sot>; a_1..a_n]`` for text, H action queries for actions."""
+    return ex.output.length + 1 if cfg.output == "text" else cfg.action_horizon
+
+
+class UniLaDiR(nn.Module):
+    def __init__(self, cfg: UniLaDiRConfig, backbone: nn.Module | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = backbone if backbone is not None else build_backbone(cfg)
+        if self.backbone.hidden_size != cfg.hidden_size:
+            raise ValueError(f"backbone width {self.backbone.hidden_size} != "
+                             f"cfg.hidden_size {cfg.hidden_size}")
+        self.embed = Embedder(cfg)
+        self.heads = Heads(cfg)
+        self.generator = make_generator(cfg.generator)
+        self.encoder = (LatentEncoder(cfg, self.backbone, self.embed.features)
+                        if cfg.reasoning else None)
+        if cfg.reasoning and cfg.schedule == "separate-stage":
+            # stage 2 reads z* from this snapshot; kept in the state dict so resuming works
+            self.fixed_encoder = self.encoder.frozen_copy(self.backbone, self.embed.features)
+            self.register_buffer("encoder_fixed", torch.tensor(False))
+
+    # --- input checks --------------------------------------------------------------------
+    def validate(self, examples: list[Example]) -> None:
+        cfg = self.cfg
+        if not examples:
+            raise ValueError("empty batch: no examples")
+        for j, ex in enumerate(examples):
+            try:
+                validate_example(ex, cfg.feature_dims, cfg.vocab_size, cfg.max_blocks,
+                                 cfg.action_dim)
+            except ValueError as err:
+                raise type(err)(f"example {j}: {err}") from None
+            if ex.output.modality != cfg.output:
+                raise ValueError(f"example {j}: output is {ex.output.modality}, "
+                                 f"the model predicts {cfg.output}")
+            if cfg.output == "action" and ex.output.length != cfg.action_horizon:
+                raise ValueError(f"example {j}: action chunk of {ex.output.length} steps, "
+                                 f"the model predicts {cfg.action_horizon}")
+
+    def validate_inputs(self, examples: list[Example]) -> None:
+        """Checks for inference: x must be usable; steps and output are not needed."""
+        if not examples:
+            raise ValueError("empty batch: no examples")
+        for j, ex in enumerate(examples):
+            probe = Example(ex.inputs, [], ex.output, ex.meta)
+            try:
+                validate_example(probe, self.cfg.feature_dims, self.cfg.vocab_size, None,
+                                 self.cfg.action_dim)
+            except ValueError as err:
+                raise type(err)(f"example {j}: {err}") from None
+
+    # --- pass 1: latent encoding ---------------------------------------------------------
+    def encode(self, examples: list[Example]) -> list[Tensor]:
+        """Clean thought blocks z* of every example: list of (K_b, Q, d_latent)."""
+        if self.encoder is None:
+            like = self.embed.latent_in.weight
+            return [like.new_zeros(0, self.cfg.n_query, self.cfg.d_latent) for _ in examples]
+        if getattr(self, "encoder_fixed", None) is not None and bool(self.encoder_fixed):
+            with torch.no_grad():
+                return self.fixed_encoder(examples, self.backbone, self.embed.features)
+        return self.encoder(examples, self.backbone, self.embed.features)
+
+    def fix_encoder(self) -> None:
+        """Separate-stage training: freeze a snapshot of the encoder path for stage 2."""
+        if getattr(self, "encoder_fixed", None) is None:
+            raise ValueError("fix_encoder() needs schedule='separate-stage'")
+        snap = self.encoder.frozen_copy(self.backbone, self.embed.features)
+        self.fixed_encoder.load_state_dict(snap.state_dict())
+        self.encoder_fixed.fill_(True)
+
+    # --- shared helpers ------------------------------------------------------------------
+    def _x_embeds(self, examples: list[Example]) -> list[Tensor]:
+        """x of every example, embedded: list of (x_len_b, D)."""
+        parts = self.embed.features.pieces([p for ex in examples for p in ex.inputs])
+        out, n = [], 0
+        for ex in examples:
+            out.append(torch.cat(parts[n: n + len(ex.inputs)]))
+            n += len(ex.inputs)
+        return out
+
+    def _run(self, p: Packed) -> Tensor:
+        experts = p.experts if self.cfg.mot else None
+        h = self.backbone(p.embeds, p.mask, p.positions, experts)              # (B, L, D)
+        return h.reshape(-1, h.shape[-1])                                       # (B*L, D)
+
+    # --- pass 2: continuation prediction -------------------------------------------------
+    def _target_steps(self, ex: Example, K: int) -> list[int]:
+        kind = self.cfg.latent_target
+        if kind == "cont":
+            return list(range(1, K))        # steps 2..K (0-based indices)
+        if kind == "recon":
+            return list(range(K))           # every step reconstructs itself
+        return []                           # frozen: no intermediate objective
+
+    def _continuation(self, examples, z_star, xs):
+        cfg = self.cfg
+        layouts, tsteps = [], []
+        for ex, z, x in zip(examples, z_star, xs, strict=True):
+            K = z.shape[0]
+            ts = self._target_steps(ex, K)
+            tl = [ex.steps[i].gt.shape[0] for i in ts]
+            tt = [ex.steps[i].modality == "text" for i in ts]
+            y_len, y_text = output_length(cfg, ex), cfg.output == "text"
+            if cfg.latent_target == "recon":
+                layouts.append(reconstruction_mask(x.shape[0], cfg.n_query, K, tl, tt, y_len, y_text))
+            elif cfg.latent_target == "cont":
+                layouts.append(continuation_mask(x.shape[0], cfg.n_query, K, tl, tt, y_len, y_text))
+            else:
+                layouts.append(prefix_mask(x.shape[0], cfg.n_query, K, y_len, y_text))
+            tsteps.append(ts)
+        canvas = Canvas(layouts, cfg.hidden_size, self.embed.latent_in.weight)
+        g = _Gather()
+        if cfg.output == "action":   # flow-matching action head: noisy chunk at t ~ U[0, 1]
+            a = torch.stack([ex.output.data for ex in examples]).to(canvas.like)   # (B, H, A)
+            eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
+            act_in = self.embed.actions(flow.interpolate(eps, a, t), t)           # (B, H, D)
+            act_v = flow.velocity_target(eps, a)                                  # (B, H, A)
+        for b, (ex, z, x) in enumerate(zip(examples, z_star, xs, strict=True)):
+            segs = layouts[b][1]
+            clean = self.embed.block(z, "clean") if z.shape[0] else None       # (K, Q, D)
+            ts = iter(tsteps[b])
+            for seg in segs:
+                if seg.kind == "input":
+                    canvas.put(b, seg, x)
+                    if cfg.reasoning:
+                        g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(z.shape[0] > 0))
+                elif seg.kind == "clean":
+                    canvas.put(b, seg, clean[seg.step - 1])
+                    g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(seg.step < z.shape[0]))
+                elif seg.kind == "target":
+                    step = ex.steps[next(ts)]
+                    if seg.text:
+                        canvas.put(b, seg, self.embed.text_stream(step.gt, "target"))
+                        g.add("text_target", canvas.flat(b, seg.start, seg.length), step.gt)
+                    else:
+                        canvas.put(b, seg, self.embed.target_placeholders(step.modality, seg.length))
+                        g.add("target:" + step.modality, canvas.flat(b, seg.start, seg.length),
+                              step.gt)
+                else:  # output y
+                    if cfg.output == "text":
+                        labels = torch.cat((ex.output.data, ex.output.data.new_full((1,), EOT)))
+                        canvas.put(b, seg, self.embed.text_stream(labels, "output"))
+                        g.add("answer", canvas.flat(b, seg.start, seg.length), labels)
+                    else:
+                        canvas.put(b, seg, act_in[b], expert=1)
+                        g.add("action", canvas.flat(b, seg.start, seg.length), act_v[b])
+        h = self._run(canvas.build())
+        heads = self.heads
+        total, count = h.new_zeros(()), 0
+        if "text_target" in g:
+            idx, lab = g.get("text_target", h.device)
+            total = total + F.cross_entropy(heads.lm(h[idx]).float(), lab, reduction="sum")
+            count += idx.numel()
+        for key in g.keys("target:"):
+            idx, lab = g.get(key, h.device)
+            per_tok = (heads.targets[key.split(":")[1]](h[idx]).float() - lab.float()).pow(2)
+            total = total + per_tok.mean(-1).sum()        # squared L2 per feature, token sum
+            count += idx.numel()
+        cont = total / max(count, 1)
+        if cfg.output == "text":
+            idx, lab = g.get("answer", h.device)
+            out = F.cross_entropy(heads.lm(h[idx]).float(), lab)
+        else:
+            idx, lab = g.get("action", h.device)
+            out = F.mse_loss(heads.action(h[idx]).float(), lab.float())
+        if "stop" in g:
+            idx, lab = g.get("stop", h.device)
+            stop = heads.stop_loss(h[idx], lab)
+        else:
+            stop = h.new_zeros(())
+        return cont, out, stop
+
+    # --- pass 3: diffusion ---------------------------------------------------------------
+    def _diffusion(self, examples, z_star, xs) -> Tensor:
+        cfg = self.cfg
+        Ks = [z.shape[0] for z in z_star]
+        if sum(Ks) == 0:
+            return self.embed.latent_in.weight.new_zeros(())
+        z_all = torch.cat([z for z in z_star if z.shape[0]])                 # (N, Q, d)
+        nb = self.generator.training_inputs(z_all)                           # sg(z*) inside
+        noisy = self.embed.block(nb.z_in, "noisy", nb.t)                     # (N, Q, D)
+        clean = self.embed.block(z_all.detach(), "clean")                    # (N, Q, D)
+        layouts = [diffusion_mask(x.shape[0], cfg.n_query, K) for x, K in zip(xs, Ks, strict=True)]
+        canvas = Canvas(layouts, cfg.hidden_size, self.embed.latent_in.weight)
+        rows, n0 = [], 0
+        for b, (_, segs) in enumerate(layouts):
+            for seg in segs:
+                if seg.kind == "input":
+                    canvas.put(b, seg, xs[b])
+                elif seg.kind == "noisy":
+                    canvas.put(b, seg, noisy[n0 + seg.step - 1])
+                    rows.append(canvas.flat(b, seg.start, seg.length))
+                else:
+                    canvas.put(b, seg, clean[n0 + seg.step - 1])
+            n0 += Ks[b]
+        h = self._run(canvas.build())
+        pred = self.heads.velocity(h[torch.stack(rows).to(h.device)])           # (N, Q, d)
+        return self.generator.loss(pred, nb.target)
+
+    # --- the joint objective -------------------------------------------------------------
+    def loss(self, examples: list[Example], diffusion: bool = True,
+             validate: bool = True) -> LossTerms:
+        """``L = L_cont + lambda * L_diff`` on a batch (paper Eq. 5); see :class:`LossTerms`.
+
+        ``diffusion=False`` drops the diffusion pass (stage 1 of separate-stage training).
+        """
+        if validate:
+            self.validate(examples)
+        cfg = self.cfg
+        z_star = self.encode(examples)
+        xs = self._x_embeds(examples)
+        cont, out, stop = self._continuation(examples, z_star, xs)
+        diff = self._diffusion(examples, z_star, xs) if diffusion and cfg.reasoning else cont * 0
+        total = cont + cfg.lambda_y * out + cfg.lambda_stop * stop + cfg.lambda_diff * diff
+        return LossTerms(cont, out, stop, diff, total)
+
+    def generate(self, examples: list[Example], **kw):
+        """Generate the latent chain and the output; see :func:`unildr_lab.sampler.generate`."""
+        from .sampler import generate
+        return generate(self, examples, **kw)
+
+    def decode(self, examples: list[Example], latents: list[Tensor], **kw):
+        """Decode the output from given chains (interventions); see :func:`unildr_lab.sampler.decode`."""
+        from .sampler import decode
+        return decode(self, examples, latents, **kw)
+
+
+class _Gather:
+    """Flat row indices and labels of each loss, collected while the canvas is filled."""
+
+    def __init__(self):
+        self._idx: dict[str, list[Tensor]] = {}
+        self._lab: dict[str, list] = {}
+
+    def add(self, key: str, rows: Tensor, label) -> None:
+        self._idx.setdefault(key, []).append(rows)
+        self._lab.setdefault(key, []).append(label)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._idx
+
+    def keys(self, prefix: str) -> list[str]:
+        return sorted(k for k in self._idx if k.startswith(prefix))
+
+    def get(self, key: str, device) -> tuple[Tensor, Tensor]:
+        idx = torch.cat(self._idx[key]).to(device)
+        labs = self._lab[key]
+        if isinstance(labs[0], int):
+            lab = torch.tensor(labs, dtype=torch.long)
+        else:
+            lab = torch.cat([torch.as_tensor(x) for x in labs])
+        return idx, lab.to(device)

@@ -1,0 +1,273 @@
+"""Inference (SPEC §3.3): generate thought blocks one at a time, stop on ``<eot>``, decode y.
+
+    encode x  ->  while stop head says <bot> and K < max_blocks:
+                      eps ~ N(0, I);  z_K+1 = integrate v(z, t | x, z_<=K) from t = 0 to 1
+                      append z_K+1 as a clean block
+              ->  greedy answer decoding (text) or the 10-step flow-matching action head
+
+The prefix ``[x; z_1; ...]`` lives in a KV cache, so each ODE step runs only the noisy
+block's ``Q`` tokens. ``use_cache=False`` recomputes the whole sequence at every call instead
+(same result; kept for tests and the benchmark). Examples of a batch stop at different
+times: an example that has stopped keeps running in the batch, but what it appends is
+masked out of its keys and its positions do not advance, so its output is as if alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .chain import Example
+from .vocab import EOT, SOT
+
+
+@dataclass
+class Generation:
+    """What :func:`generate` returns.
+
+    latents:      per example the generated chain z_1..z_K, (K_b, Q, d_latent)
+    n_blocks:     (B,) int64, K_b as decided by the stop prediction
+    stop_probs:   per example (K_b + 1,) probability of <bot> at each decision
+    answers:      text tasks: per example the greedy answer ids (without <eot>)
+    actions:      action tasks: (B, H, action_dim)
+    trajectories: with return_trajectory: per example (K_b, steps + 1, Q, d_latent)
+    """
+
+    latents: list[Tensor]
+    n_blocks: Tensor
+    stop_probs: list[Tensor]
+    answers: list[Tensor] | None = None
+    actions: Tensor | None = None
+    trajectories: list[Tensor] | None = None
+
+
+class Prefix:
+    """The sequence read so far, as a KV cache (or, uncached, as embeddings to recompute).
+
+    key_valid (B, L_past) marks the keys each example may read; next_pos (B,) is the
+    position id of each example's next token.
+    """
+
+    def __init__(self, model, batch: int, device, use_cache: bool = True):
+        self.model = model
+        self.backbone = model.backbone
+        self.use_cache = use_cache
+        self.cache = self.backbone.new_cache() if use_cache else None
+        self.key_valid = torch.zeros(batch, 0, dtype=torch.bool, device=device)
+        self.next_pos = torch.zeros(batch, dtype=torch.long, device=device)
+        # uncached mode keeps everything needed to rerun the prefix
+        self.embeds = self.mask = self.positions = self.experts = None
+
+    def run(self, emb: Tensor, inner: Tensor, update: bool, active: Tensor | None = None,
+            expert: int = 0, valid: Tensor | None = None) -> Tensor:
+        """Run new tokens emb (B, n, D) that read the valid prefix and, among themselves,
+        ``inner`` ((n, n) or (B, n, n)).
+
+        With ``update`` the tokens join the prefix: as readable keys where ``valid`` (B, n)
+        (default: every token of the ``active`` examples), and each active example's next
+        position advances by its number of valid tokens. Returns hidden states (B, n, D).
+        """
+        B, n, _ = emb.shape
+        dev = emb.device
+        if active is None:
+            active = torch.ones(B, dtype=torch.bool, device=dev)
+        if valid is None:
+            valid = active[:, None].expand(B, n)
+        past = self.key_valid.shape[1]
+        mask = torch.cat((self.key_valid[:, None, :].expand(B, n, past),
+                          inner.to(dev).expand(B, n, n)), dim=-1)                   # (B, n, Lp+n)
+        pos = self.next_pos[:, None] + torch.arange(n, device=dev)                  # (B, n)
+        experts = (torch.full((B, n), expert, dtype=torch.long, device=dev)
+                   if self.model.cfg.mot else None)
+        if self.use_cache:
+            h = self.backbone(emb, mask, pos, experts, cache=self.cache, update_cache=update)
+        else:
+            h = self._recompute(emb, mask, pos, experts, update)
+        if update:
+            self.key_valid = torch.cat((self.key_valid, valid), dim=1)
+            self.next_pos = self.next_pos + valid.long().sum(1)
+        return h
+
+    def _recompute(self, emb, mask, pos, experts, update):
+        B, n, D = emb.shape
+        if self.embeds is None:
+            self.embeds = emb.new_zeros(B, 0, D)
+            self.mask = torch.zeros(B, 0, 0, dtype=torch.bool, device=emb.device)
+            self.positions = pos.new_zeros(B, 0)
+            self.experts = None if experts is None else experts.new_zeros(B, 0)
+        past = self.embeds.shape[1]
+        old = torch.cat((self.mask, self.mask.new_zeros(B, past, n)), dim=-1)       # (B, Lp, Lp+n)
+        full_mask = torch.cat((old, mask), dim=1)                                    # (B, Lp+n, Lp+n)
+        full = torch.cat((self.embeds, emb), dim=1)
+        full_pos = torch.cat((self.positions, pos), dim=1)
+        full_exp = None if experts is None else torch.cat((self.experts, experts), dim=1)
+        h = self.backbone(full, full_mask, full_pos, full_exp)[:, past:]
+        if update:
+            self.embeds, self.mask, self.positions, self.experts = full, full_mask, full_pos, full_exp
+        return h
+
+
+def _start(model, examples: list[Example], use_cache: bool) -> tuple[Prefix, Tensor]:
+    """Run x (right-padded, causal) into a new prefix; returns it and the hidden state at
+    each example's last x token (B, D), where the first stop decision is read."""
+    xs = model._x_embeds(examples)
+    lens = torch.tensor([x.shape[0] for x in xs])
+    L = int(lens.max())
+    emb = torch.stack([F.pad(x, (0, 0, 0, L - x.shape[0])) for x in xs])           # (B, L, D)
+    dev = emb.device
+    valid = (torch.arange(L)[None, :] < lens[:, None]).to(dev)                      # (B, L)
+    causal = torch.tril(torch.ones(L, L, dtype=torch.bool, device=dev))
+    inner = (causal[None] & valid[:, None, :]) | torch.eye(L, dtype=torch.bool, device=dev)
+    prefix = Prefix(model, len(xs), dev, use_cache)
+    h = prefix.run(emb, inner, update=True, valid=valid)                            # (B, L, D)
+    return prefix, h[torch.arange(len(xs)), (lens - 1).to(dev)]
+
+
+def _append_block(model, prefix: Prefix, z: Tensor, active: Tensor) -> Tensor:
+    """Append clean blocks z (B, Q, d) for the active examples; returns the stop hidden (B, D)."""
+    Q = z.shape[1]
+    h = prefix.run(model.embed.block(z, "clean"), torch.ones(Q, Q, dtype=torch.bool),
+                   update=True, active=active)
+    return h[:, -1]
+
+
+def _sample_block(model, prefix: Prefix, noise: Tensor, steps: int, method: str,
+                  return_trajectory: bool) -> Tensor:
+    """Denoise one block from noise (B, Q, d), reading the prefix, without changing it."""
+    Q = noise.shape[1]
+    full = torch.ones(Q, Q, dtype=torch.bool)
+
+    def predict(z: Tensor, t: Tensor) -> Tensor:
+        h = prefix.run(model.embed.block(z, "noisy", t), full, update=False)       # (B, Q, D)
+        return model.heads.velocity(h)                                              # (B, Q, d)
+
+    return model.generator.sample(predict, noise, steps, method, return_trajectory)
+
+
+def _decode_output(model, prefix: Prefix, generator: torch.Generator | None):
+    cfg = model.cfg
+    B = prefix.next_pos.shape[0]
+    dev = prefix.next_pos.device
+    if cfg.output == "text":
+        tok = torch.full((B,), SOT, dtype=torch.long, device=dev)
+        done = torch.zeros(B, dtype=torch.bool, device=dev)
+        out = []
+        one = torch.ones(1, 1, dtype=torch.bool)
+        for _ in range(cfg.max_answer_tokens):
+            emb = model.embed.features.embed("text", tok) + model.embed.features.kind_vec("output")
+            h = prefix.run(emb[:, None], one, update=True)[:, -1]                  # (B, D)
+            tok = model.heads.lm(h).argmax(-1)                                      # greedy
+            out.append(torch.where(done, torch.full_like(tok, EOT), tok))
+            done = done | (tok == EOT)
+            if bool(done.all()):
+                break
+        ids = torch.stack(out, dim=1)                                               # (B, T)
+        answers = []
+        for row in ids:
+            end = (row == EOT).nonzero()
+            answers.append(row[: int(end[0])] if len(end) else row)
+        return answers, None
+    H, A = cfg.action_horizon, cfg.action_dim
+    like = model.embed.latent_in.weight
+    noise = torch.randn(B, H, A, generator=generator, dtype=like.dtype).to(dev)
+    full = torch.ones(H, H, dtype=torch.bool)
+
+    def velocity(a: Tensor, t: Tensor) -> Tensor:
+        h = prefix.run(model.embed.actions(a, t), full, update=False, expert=1)
+        return model.heads.action(h)
+
+    from .flow import integrate
+    return None, integrate(velocity, noise, cfg.action_steps, "euler")
+
+
+def _stop_prob(model, h: Tensor) -> Tensor:
+    return model.heads.stop_logits(h).float().softmax(-1)[:, 1]                     # P(<bot>)
+
+
+@torch.no_grad()
+def generate(model, examples: list[Example], steps: int | None = None, method: str | None = None,
+             max_blocks: int | None = None, return_trajectory: bool = False,
+             generator: torch.Generator | None = None, use_cache: bool = True,
+             force_blocks: list[int] | None = None, decode_output: bool = True) -> Generation:
+    """Generate the latent chain with <bot> stopping, then the output (SPEC §3.3).
+
+    steps/method: ODE steps and solver of each block (default: the config's, Euler, 10).
+    generator: a torch.Generator for the noise, so evaluations are paired across conditions.
+    force_blocks: generate exactly this many blocks per example instead of asking the stop
+    head (for analyses of the chain; the stop probabilities are still recorded).
+    """
+    model.validate_inputs(examples)
+    cfg = model.cfg
+    steps = cfg.ode_steps if steps is None else steps
+    method = cfg.ode_method if method is None else method
+    cap = cfg.max_blocks if max_blocks is None else max_blocks
+    B = len(examples)
+    prefix, h = _start(model, examples, use_cache)
+    dev = h.device
+    n_blocks = torch.zeros(B, dtype=torch.long, device=dev)
+    probs = [[] for _ in range(B)]
+    latents = [[] for _ in range(B)]
+    trajs = [[] for _ in range(B)]
+    forced = None if force_blocks is None else torch.tensor(force_blocks, device=dev)
+
+    def decide(h: Tensor) -> Tensor:
+        p = _stop_prob(model, h)
+        for b in range(B):
+            if len(probs[b]) <= int(n_blocks[b]):
+                probs[b].append(p[b].cpu())
+        more = p > 0.5 if forced is None else n_blocks < forced
+        return more & (n_blocks < cap)
+
+    active = decide(h) if cfg.reasoning else torch.zeros(B, dtype=torch.bool, device=dev)
+    like = model.embed.latent_in.weight
+    while bool(active.any()):
+        noise = torch.randn(B, cfg.n_query, cfg.d_latent, generator=generator,
+                            dtype=like.dtype).to(dev)
+        out = _sample_block(model, prefix, noise, steps, method, return_trajectory)
+        z = out[-1] if return_trajectory else out                                   # (B, Q, d)
+        for b in active.nonzero().flatten().tolist():
+            latents[b].append(z[b])
+            if return_trajectory:
+                trajs[b].append(out[:, b])
+        h = _append_block(model, prefix, z, active)
+        n_blocks = n_blocks + active.long()
+        active = active & decide(h)
+    empty = like.new_zeros(0, cfg.n_query, cfg.d_latent)
+    gen = Generation(latents=[torch.stack(zs) if zs else empty for zs in latents],
+                     n_blocks=n_blocks.cpu(), stop_probs=[torch.stack(p) for p in probs]
+                     if cfg.reasoning else [torch.zeros(0) for _ in range(B)])
+    if return_trajectory:
+        gen.trajectories = [torch.stack(t) if t else like.new_zeros(0, steps + 1, cfg.n_query,
+                                                                     cfg.d_latent) for t in trajs]
+    if decode_output:
+        gen.answers, gen.actions = _decode_output(model, prefix, generator)
+    return gen
+
+
+@torch.no_grad()
+def decode(model, examples: list[Example], latents: list[Tensor],
+           generator: torch.Generator | None = None, use_cache: bool = True) -> Generation:
+    """Decode the output from given chains (K_b, Q, d) with fresh hidden states.
+
+    Used by the latent interventions (paper App. B.4): the chain is replaced (zeroed,
+    shuffled, taken from another example) and the output recomputed, input unchanged.
+    """
+    model.validate_inputs(examples)
+    if len(latents) != len(examples):
+        raise ValueError(f"{len(latents)} chains for {len(examples)} examples")
+    prefix, _ = _start(model, examples, use_cache)
+    dev = prefix.next_pos.device
+    Ks = torch.tensor([z.shape[0] for z in latents], device=dev)
+    cfg = model.cfg
+    like = model.embed.latent_in.weight
+    for k in range(int(Ks.max()) if len(latents) else 0):
+        z = torch.stack([zs[k] if zs.shape[0] > k else like.new_zeros(cfg.n_query, cfg.d_latent)
+                         for zs in latents]).to(dev)
+        _append_block(model, prefix, z, Ks > k)
+    answers, actions = _decode_output(model, prefix, generator)
+    return Generation(latents=list(latents), n_blocks=Ks.cpu(),
+                      stop_probs=[torch.zeros(0) for _ in latents], answers=answers,
+                      actions=actions)

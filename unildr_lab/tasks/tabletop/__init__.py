@@ -1,0 +1,1 @@
+"""The ``tabletop`` VLA toy of SPEC §4: a kinematic tabletop, a scripted expert, observations."""

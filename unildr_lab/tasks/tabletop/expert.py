@@ -1,0 +1,180 @@
+"""A scripted expert: plans keyframes for a scene and interpolates them into 7-D actions.
+
+Keyframes (gripper pose + grip state to reach), by family:
+
+- pick-and-place (``pick_place``, ``stack``, and each stage of ``sort``):
+  ``above`` (over the block at travel height, open) -> ``descend`` (grasp point at the
+  block centre) -> ``grasp`` (close) -> ``lift`` -> ``carry`` (over the destination) ->
+  ``lower`` (block just above its resting height) -> ``release`` (open) -> ``retreat`` (up);
+- ``push``: ``behind`` (over the start of the push, gripper closed and turned along the
+  push) -> ``lower`` (fingers at block height) -> ``push`` (block centre reaches the pad
+  centre) -> ``retreat`` (back off and up).
+
+Between keyframes the gripper moves in a straight line at constant speed, with the
+fewest steps that keep every axis within ``max_step`` and the yaw within
+``max_yaw_step``; a pure grip change takes one step. Each segment is planned from the
+gripper's actual pose, so float rounding never accumulates. The demo's keyframe index
+``k`` is the time step at which the scene ``scenes[k]`` has reached that keyframe.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .families import push_path
+from .scene import FAMILIES, HALF, Scene, wrap_angle
+from .sim import TabletopConfig, TabletopEnv, instruction, success
+
+Z_TRAVEL = 0.22  # grasp-point height for moves: a carried block clears a two-block stack
+PUSH_Z = 0.035  # grasp-point height while pushing (inside a table block's height band)
+PLACE_DROP = 0.004  # a placed block is released this far above its resting height
+BACK_OFF = 0.03  # how far the gripper backs away after a push
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """A gripper pose to reach: ``pos`` (3,) grasp point, ``yaw`` radians, ``open`` grip."""
+
+    name: str
+    pos: tuple[float, float, float]
+    yaw: float
+    open: bool
+
+
+@dataclass
+class Demo:
+    """One expert demonstration.
+
+    scenes:          T + 1 scenes; ``scenes[t]`` is the state before ``actions[t]``.
+    actions:         (T, 7) float32 actions (replaying them from ``scenes[0]`` reproduces
+                     ``scenes`` exactly).
+    keyframes:       (K,) int64 strictly increasing time steps in ``1..T``; ``scenes[k]``
+                     is the state when keyframe ``keyframe_names[i]`` is reached; the last is T.
+    keyframe_names:  K names (see the module docstring).
+    family, instruction, seed (``reset`` seed), success (the family's condition at the end).
+    """
+
+    scenes: list[Scene]
+    actions: np.ndarray
+    keyframes: np.ndarray
+    keyframe_names: tuple[str, ...]
+    family: str
+    instruction: str
+    seed: int
+    success: bool
+
+    @property
+    def T(self) -> int:
+        """Number of actions."""
+        return len(self.actions)
+
+
+def _pick_place(xyz: np.ndarray, dest_xy: np.ndarray, rest_z: float) -> list[Keyframe]:
+    """Keyframes to move the block centred at ``xyz`` (3,) to rest at ``(dest_xy, rest_z)``."""
+    bx, by, bz = (float(v) for v in xyz)
+    dx, dy = (float(v) for v in dest_xy)
+    return [
+        Keyframe("above", (bx, by, Z_TRAVEL), 0.0, True),
+        Keyframe("descend", (bx, by, bz), 0.0, True),
+        Keyframe("grasp", (bx, by, bz), 0.0, False),
+        Keyframe("lift", (bx, by, Z_TRAVEL), 0.0, False),
+        Keyframe("carry", (dx, dy, Z_TRAVEL), 0.0, False),
+        Keyframe("lower", (dx, dy, rest_z + PLACE_DROP), 0.0, False),
+        Keyframe("release", (dx, dy, rest_z + PLACE_DROP), 0.0, True),
+        Keyframe("retreat", (dx, dy, Z_TRAVEL), 0.0, True),
+    ]
+
+
+def _push(block_xy: np.ndarray, pad_xy: np.ndarray) -> list[Keyframe]:
+    """Keyframes to push the block at ``block_xy`` (2,) in a straight line onto ``pad_xy``."""
+    start, end = push_path(block_xy, pad_xy)  # (2,), (2,)
+    d = (pad_xy - block_xy) / np.linalg.norm(pad_xy - block_xy)  # (2,)
+    yaw = math.atan2(d[1], d[0])
+    back = end - BACK_OFF * d  # (2,)
+    return [
+        Keyframe("behind", (float(start[0]), float(start[1]), Z_TRAVEL), yaw, False),
+        Keyframe("lower", (float(start[0]), float(start[1]), PUSH_Z), yaw, False),
+        Keyframe("push", (float(end[0]), float(end[1]), PUSH_Z), yaw, False),
+        Keyframe("retreat", (float(back[0]), float(back[1]), Z_TRAVEL), yaw, False),
+    ]
+
+
+def plan_keyframes(scene: Scene) -> list[Keyframe]:
+    """The expert's keyframes for ``scene`` (planned once, from the initial layout)."""
+    pos, fam = scene.block_pos, scene.family
+    if fam == "pick_place":
+        return _pick_place(pos[scene.subject], scene.pad_pos[scene.target], HALF)
+    if fam == "stack":
+        top = pos[scene.target, 2] + HALF
+        return _pick_place(pos[scene.subject], pos[scene.target, :2], top + HALF)
+    if fam == "push":
+        return _push(pos[scene.subject, :2], scene.pad_pos[scene.target])
+    if fam == "sort":
+        pad_of = {int(c): k for k, c in enumerate(scene.pad_colour)}
+        frames: list[Keyframe] = []
+        for i, c in enumerate(scene.block_colour):
+            frames += _pick_place(pos[i], scene.pad_pos[pad_of[int(c)]], HALF)
+        return frames
+    raise ValueError(f"unknown family {fam!r}; allowed: {FAMILIES}")
+
+
+def segment_actions(scene: Scene, frame: Keyframe, config: TabletopConfig) -> np.ndarray:
+    """Constant-speed actions (n, 7) float32 taking the gripper of ``scene`` to ``frame``."""
+    dpos = np.asarray(frame.pos) - scene.gripper_pos  # (3,)
+    dyaw = wrap_angle(frame.yaw - scene.gripper_yaw)
+    # 0.999: leave room for float32 rounding so no action is clipped by the simulator
+    n = math.ceil(
+        max(
+            np.abs(dpos).max() / (config.max_step * 0.999),
+            abs(dyaw) / (config.max_yaw_step * 0.999),
+            1.0,
+        )
+    )
+    step = np.zeros(7)
+    step[:3] = dpos / n
+    step[5] = dyaw / n
+    step[6] = 1.0 if frame.open else 0.0
+    return np.tile(step.astype(np.float32), (n, 1))  # (n, 7)
+
+
+def run_expert(env: TabletopEnv, seed: int, family: str) -> Demo:
+    """Reset ``env`` with ``(seed, family)``, run the expert and record the demo."""
+    scene = env.reset(seed, family)
+    scenes, actions, keyframes = [scene], [], []
+    frames = plan_keyframes(scene)
+    for frame in frames:
+        for a in segment_actions(scenes[-1], frame, env.config):
+            actions.append(a)
+            scenes.append(env.step(a))
+        keyframes.append(len(actions))
+    return Demo(
+        scenes=scenes,
+        actions=np.stack(actions).astype(np.float32),  # (T, 7)
+        keyframes=np.asarray(keyframes, dtype=np.int64),  # (K,)
+        keyframe_names=tuple(f.name for f in frames),
+        family=family,
+        instruction=instruction(scene),
+        seed=int(seed),
+        success=success(scenes[-1]),
+    )
+
+
+def make_demos(
+    family: str, n: int = 100, seed: int = 0, config: TabletopConfig | None = None
+) -> list[Demo]:
+    """``n`` expert demos of ``family``; demo ``i`` uses reset seed ``seed * 1_000_003 + i``.
+
+    Deterministic given the arguments; distinct ``seed`` values give disjoint scene seeds
+    for ``n <= 1_000_003``. Failed demos are kept, with ``success=False``.
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES}")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"n must be a non-negative int, got {n!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    env = TabletopEnv(config)
+    return [run_expert(env, seed * 1_000_003 + i, family) for i in range(n)]
