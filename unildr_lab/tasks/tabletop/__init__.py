@@ -1,1 +1,39 @@
-"""The ``tabletop`` VLA toy of SPEC §4: a kinematic tabletop, a scripted expert, observations."""
+"""The ``tabletop`` VLA toy of SPEC §4: a kinematic tabletop, a scripted expert, observations.
+
+- :mod:`.scene`    world constants, colours and :class:`Scene`;
+- :mod:`.families` the task families: scene sampling, :func:`instruction`, :func:`success`;
+- :mod:`.sim`      :class:`TabletopEnv`: reset / step with 7-D actions;
+- :mod:`.expert`   keyframe planning and :func:`make_demos`;
+- :mod:`.observe`  :func:`render`, :func:`point_cloud`, :func:`robot_state`.
+"""
+
+from .expert import Demo, Keyframe, make_demos, plan_keyframes, run_expert
+from .families import WORDS, instruction, success
+from .observe import STATE_DIM, point_cloud, render, robot_state
+from .scene import BLOCK_SIZE, COLOURS, FAMILIES, PAD_SIZE, PALETTE, Scene
+from .sim import ACTION_DIM, TabletopConfig, TabletopEnv, clip_action
+
+__all__ = [
+    "ACTION_DIM",
+    "BLOCK_SIZE",
+    "COLOURS",
+    "FAMILIES",
+    "PAD_SIZE",
+    "PALETTE",
+    "STATE_DIM",
+    "WORDS",
+    "Demo",
+    "Keyframe",
+    "Scene",
+    "TabletopConfig",
+    "TabletopEnv",
+    "clip_action",
+    "instruction",
+    "make_demos",
+    "plan_keyframes",
+    "point_cloud",
+    "render",
+    "robot_state",
+    "run_expert",
+    "success",
+]

@@ -151,7 +151,7 @@ def sample_scene(rng: np.random.Generator, family: str) -> Scene:
     if family not in FAMILIES:
         raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES}")
     n_colours = len(COLOURS)
-    while True:
+    for _ in range(10_000):  # rejection sampling; a few tries are typical
         if family == "sort":
             n_blocks = int(rng.integers(2, 4))
             block_colour = rng.choice(n_colours, size=n_blocks, replace=False)
@@ -192,3 +192,4 @@ def sample_scene(rng: np.random.Generator, family: str) -> Scene:
             subject=subject,
             target=target,
         )
+    raise RuntimeError(f"sample_scene: could not lay out a {family!r} scene")

@@ -1,10 +1,10 @@
 """Observations of a tabletop scene: a front RGB image, a coloured point cloud, robot state.
 
 - :func:`render` ray-casts a pinhole camera in front of the table (on the ``y < 0``
-  side, looking down at about 45 degrees). Every pixel's ray is intersected with the
-  floor plane (table, pads, soft vertical shadows) and with axis-aligned boxes (blocks
-  in the world frame, gripper parts in the gripper frame); the nearest hit wins. Faces
-  are shaded by their normal (top brightest), which is enough to read heights.
+  side, 1.15 above the table, looking down at about 60 degrees). Every pixel's ray is
+  intersected with the floor plane (table, pads, soft vertical shadows) and with
+  axis-aligned boxes (blocks in the world frame, gripper parts in the gripper frame);
+  the nearest hit wins. Faces are shaded by their normal (top brightest).
 - :func:`point_cloud` samples a fixed number of points on the table, the pads, the
   visible surfaces of every block (top and four sides) and the gripper, as an ideal
   fused multi-view depth camera would see them; xyz in table units, rgb the albedo.
@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -22,8 +23,8 @@ from .scene import HALF, PAD_SIZE, PALETTE, Scene, rot_z
 __all__ = ["STATE_DIM", "gripper_boxes", "point_cloud", "render", "robot_state"]
 
 STATE_DIM = 8
-EYE = np.array([0.5, -0.62, 0.78])  # camera centre
-LOOK_AT = np.array([0.5, 0.42, 0.0])
+EYE = np.array([0.5, -0.3, 1.15])  # camera centre
+LOOK_AT = np.array([0.5, 0.37, 0.0])
 FOV_DEG = 52.0
 
 TABLE_RGB = np.array([0.62, 0.62, 0.60], dtype=np.float32)
@@ -69,9 +70,23 @@ def gripper_boxes(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return lo, hi, rgb
 
 
+@dataclass(frozen=True)
+class _Camera:
+    """Scene-independent ray data for one image size (P = size * size pixels).
+
+    dirs (3, P) unit ray directions, row-major from the top-left pixel; t_floor (P,)
+    distance to the plane z = 0 (inf for rays that miss it); floor_xy (2, P) where they
+    meet it; background (P, 3) the empty table, the floor around it and the sky.
+    """
+
+    dirs: np.ndarray
+    t_floor: np.ndarray
+    floor_xy: np.ndarray
+    background: np.ndarray
+
+
 @lru_cache(maxsize=8)
-def _rays(size: int) -> np.ndarray:
-    """Unit ray directions (size*size, 3) of the camera, row-major from the top-left pixel."""
+def _camera(size: int) -> _Camera:
     fwd = LOOK_AT - EYE
     fwd = fwd / np.linalg.norm(fwd)
     right = np.cross(fwd, [0.0, 0.0, 1.0])
@@ -81,27 +96,40 @@ def _rays(size: int) -> np.ndarray:
     c = (np.arange(size) + 0.5) / size * 2 - 1  # (S,) pixel centres in [-1, 1]
     u, v = np.meshgrid(c, -c)  # (S, S) each; v is +1 at the top row
     d = fwd + half * (u[..., None] * right + v[..., None] * up)  # (S, S, 3)
-    d = d.reshape(-1, 3)  # (P, 3)
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    d = d.reshape(-1, 3).T  # (3, P)
+    d = d / np.linalg.norm(d, axis=0)
     d[np.abs(d) < 1e-12] = 1e-12  # no exact zeros: the slab test divides by them
-    d.setflags(write=False)
-    return d
+    down = d[2] < 0
+    t_floor = np.where(down, -EYE[2] / np.where(down, d[2], -1.0), np.inf)  # (P,)
+    xy = EYE[:2, None] + d[:2] * np.where(down, t_floor, 0.0)  # (2, P)
+    on_table = down & (xy >= 0).all(0) & (xy <= 1).all(0)  # (P,)
+    bg = np.where(on_table[:, None], TABLE_RGB, FLOOR_RGB)  # (P, 3)
+    bg[~down] = SKY_RGB
+    for arr in (d, t_floor, xy, bg):
+        arr.setflags(write=False)
+    return _Camera(d, t_floor, xy, bg)
 
 
 def _hit_boxes(origin, dirs, lo, hi):
-    """Slab test of rays against boxes.
+    """Slab test of rays against axis-aligned boxes.
 
-    origin (3,), dirs (P, 3), lo/hi (B, 3) -> ``t (P, B)`` (inf where missed) and
-    ``axis (P, B)``, the axis of the entered face (0: x, 1: y, 2: z).
+    origin (3,), dirs (3, P), lo/hi (B, 3) -> ``t (B, P)``, the entry distance (inf
+    where missed), and ``shade (B, P)``, the brightness of the entered face.
     """
-    inv = 1.0 / dirs  # (P, 3)
-    t1 = (lo[None] - origin) * inv[:, None]  # (P, B, 3)
-    t2 = (hi[None] - origin) * inv[:, None]  # (P, B, 3)
-    tmin = np.minimum(t1, t2)  # (P, B, 3)
-    near = tmin.max(-1)  # (P, B)
-    far = np.maximum(t1, t2).min(-1)  # (P, B)
+    inv = 1.0 / dirs  # (3, P)
+    t_in, t_out = [], []
+    for k in range(3):  # one slab per axis; (B, P) each
+        t1 = (lo[:, k, None] - origin[k]) * inv[k]
+        t2 = (hi[:, k, None] - origin[k]) * inv[k]
+        t_in.append(np.minimum(t1, t2))
+        t_out.append(np.maximum(t1, t2))
+    near = np.maximum(np.maximum(t_in[0], t_in[1]), t_in[2])  # (B, P)
+    far = np.minimum(np.minimum(t_out[0], t_out[1]), t_out[2])  # (B, P)
     hit = (near <= far) & (near > 0)
-    return np.where(hit, near, np.inf), tmin.argmax(-1)
+    shade = np.where(
+        near == t_in[2], FACE_SHADE[2], np.where(near == t_in[1], FACE_SHADE[1], FACE_SHADE[0])
+    )  # (B, P)
+    return np.where(hit, near, np.inf), shade
 
 
 def render(scene: Scene, size: int = 32) -> np.ndarray:
@@ -110,38 +138,38 @@ def render(scene: Scene, size: int = 32) -> np.ndarray:
         raise ValueError(f"render: scene must be a Scene, got {type(scene).__name__}")
     if isinstance(size, bool) or not isinstance(size, int | np.integer) or not 8 <= size <= 512:
         raise ValueError(f"render: size must be an int in [8, 512], got {size!r}")
-    dirs = _rays(int(size))  # (P, 3)
-    # floor plane z = 0: table, pads and shadows
-    t_floor = np.where(dirs[:, 2] < 0, -EYE[2] / dirs[:, 2], np.inf)  # (P,)
-    xy = EYE[:2] + dirs[:, :2] * np.minimum(t_floor, 1e3)[:, None]  # (P, 2)
-    on_table = (xy >= 0).all(1) & (xy <= 1).all(1) & np.isfinite(t_floor)  # (P,)
-    rgb = np.where(on_table[:, None], TABLE_RGB, FLOOR_RGB)  # (P, 3)
-    rgb[~np.isfinite(t_floor)] = SKY_RGB
+    cam = _camera(int(size))
+    fx, fy = cam.floor_xy  # (P,) each
+    rgb = cam.background  # (P, 3)
+    # pads on the table
     if scene.n_pads:
-        inside = (np.abs(xy[:, None] - scene.pad_pos[None]) <= PAD_SIZE / 2).all(-1)  # (P, M)
-        which = inside.argmax(1)  # (P,)
-        pad_rgb = PAD_TINT * PALETTE[scene.pad_colour[which]] + (1 - PAD_TINT) * TABLE_RGB
-        rgb = np.where(inside.any(1)[:, None], pad_rgb, rgb)  # (P, 3)
+        px, py = scene.pad_pos[:, 0, None], scene.pad_pos[:, 1, None]  # (M, 1) each
+        inside = (np.abs(fx - px) <= PAD_SIZE / 2) & (np.abs(fy - py) <= PAD_SIZE / 2)  # (M, P)
+        pad_rgb = PAD_TINT * PALETTE[scene.pad_colour] + (1 - PAD_TINT) * TABLE_RGB  # (M, 3)
+        rgb = np.where(inside.any(0)[:, None], pad_rgb[inside.argmax(0)], rgb)  # (P, 3)
     # soft shadows straight below blocks and the gripper: a cue for their height
     casters = np.concatenate([scene.block_pos, scene.gripper_pos[None]])  # (N + 1, 3)
-    radius = np.r_[np.full(scene.n_blocks, HALF * 1.15), 0.035]  # (N + 1,)
-    d2 = ((xy[:, None] - casters[None, :, :2]) ** 2).sum(-1)  # (P, N + 1)
-    shade = np.where(d2 < radius**2, 0.55 + 0.45 * np.minimum(casters[:, 2] / 0.4, 1), 1.0)
-    rgb = rgb * shade.min(1)[:, None]  # (P, 3)
+    radius = np.r_[np.full(scene.n_blocks, HALF * 1.15), 0.035][:, None]  # (N + 1, 1)
+    d2 = (fx - casters[:, 0, None]) ** 2 + (fy - casters[:, 1, None]) ** 2  # (N + 1, P)
+    dark = 0.55 + 0.45 * np.minimum(casters[:, 2, None] / 0.4, 1.0)  # (N + 1, 1)
+    rgb = rgb * np.where(d2 < radius**2, dark, 1.0).min(0)[:, None]  # (P, 3)
     # blocks (world frame) and gripper parts (gripper frame: rotate the rays instead)
-    block_t, block_ax = _hit_boxes(EYE, dirs, scene.block_pos - HALF, scene.block_pos + HALF)
+    block_t, block_shade = _hit_boxes(
+        EYE, cam.dirs, scene.block_pos - HALF, scene.block_pos + HALF
+    )  # (N, P) each
     r = rot_z(scene.gripper_yaw)
     g_lo, g_hi, g_rgb = gripper_boxes(scene)
-    grip_t, grip_ax = _hit_boxes((EYE - scene.gripper_pos) @ r, dirs @ r, g_lo, g_hi)
-    t = np.concatenate([block_t, grip_t], 1)  # (P, N + G)
-    ax = np.concatenate([block_ax, grip_ax], 1)  # (P, N + G)
+    grip_t, grip_shade = _hit_boxes(
+        (EYE - scene.gripper_pos) @ r, r.T @ cam.dirs, g_lo, g_hi
+    )  # (G, P) each
+    t = np.concatenate([block_t, grip_t])  # (N + G, P)
+    shade = np.concatenate([block_shade, grip_shade])  # (N + G, P)
     box_rgb = np.concatenate([PALETTE[scene.block_colour], g_rgb])  # (N + G, 3)
-    k = t.argmin(1)  # (P,) nearest box
-    rows = np.arange(len(dirs))
-    t_box = t[rows, k]  # (P,)
-    lit = box_rgb[k] * FACE_SHADE[ax[rows, k]][:, None]  # (P, 3)
-    rgb = np.where((t_box < t_floor)[:, None], lit, rgb)  # (P, 3)
-    img = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+    k = t.argmin(0)  # (P,) nearest box
+    cols = np.arange(t.shape[1])
+    lit = box_rgb[k] * shade[k, cols][:, None]  # (P, 3)
+    rgb = np.where((t[k, cols] < cam.t_floor)[:, None], lit, rgb)  # (P, 3)
+    img = (np.clip(rgb, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)  # (P, 3)
     return img.reshape(size, size, 3)
 
 
@@ -194,11 +222,11 @@ def point_cloud(scene: Scene, n_points: int = 256, seed: int = 0) -> np.ndarray:
         pts.append(_sample_box_surface(rng, b - HALF, b + HALF, c))
         cols.append(np.tile(PALETTE[scene.block_colour[i]], (c, 1)))
     g_lo, g_hi, g_rgb = gripper_boxes(scene)
-    part = rng.choice(len(g_lo), size=counts[-1])  # (c,) equal share per part
-    local = np.concatenate([_sample_box_surface(rng, g_lo[j], g_hi[j], 1) for j in part])
-    local = local.reshape(-1, 3)  # (c, 3), also when c == 0
-    pts.append(scene.gripper_pos + local @ rot_z(scene.gripper_yaw).T)
-    cols.append(g_rgb[part].reshape(-1, 3))
+    per_part = np.bincount(rng.choice(len(g_lo), size=counts[-1]), minlength=len(g_lo))
+    for j, c in enumerate(per_part):  # about an equal share of points per part
+        local = _sample_box_surface(rng, g_lo[j], g_hi[j], c)  # (c, 3) gripper frame
+        pts.append(scene.gripper_pos + local @ rot_z(scene.gripper_yaw).T)
+        cols.append(np.tile(g_rgb[j], (c, 1)))
     cloud = np.c_[np.concatenate(pts), np.concatenate(cols)].astype(np.float32)  # (n, 6)
     return cloud[rng.permutation(n_points)]
 

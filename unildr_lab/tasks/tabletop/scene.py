@@ -163,18 +163,3 @@ class Scene:
             target=self.target,
             t=self.t,
         )
-
-    def support_height(self, xy: np.ndarray, exclude: int = -1) -> float:
-        """Height of the highest surface under a block footprint centred at ``xy``.
-
-        The table and the (flat) pads give 0; a resting block whose footprint overlaps
-        gives its top. The held block and ``exclude`` are ignored.
-        """
-        top = 0.0
-        for j in range(self.n_blocks):
-            if j == self.held or j == exclude:
-                continue
-            dx, dy = np.abs(self.block_pos[j, :2] - xy)
-            if dx < BLOCK_SIZE - SETTLE_TOL and dy < BLOCK_SIZE - SETTLE_TOL:
-                top = max(top, self.block_pos[j, 2] + HALF)
-        return top

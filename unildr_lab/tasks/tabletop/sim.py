@@ -18,7 +18,8 @@ One :meth:`TabletopEnv.step` does, in order:
    side from outside (or were already touching it): it slides along the motion just far
    enough to stay in contact; a pushed block pushes the blocks ahead of it the same way.
    Fingers that are already inside a block's footprint (an open gripper that descended
-   around it to grasp) never push it, and vertical motion never pushes;
+   around it to grasp) never push it, and vertical motion never pushes. The table edge
+   stops pushed blocks, and the fingers with them;
 3. **grip**: closing (open -> closed) with the grasp point within GRASP_RADIUS of a
    block centre horizontally and inside its height band grasps it (only a block with
    nothing on top); opening releases the held block;
@@ -51,8 +52,16 @@ from .scene import (
     wrap_angle,
 )
 
-__all__ = ["FAMILIES", "WORDS", "Scene", "TabletopConfig", "TabletopEnv", "clip_action",
-           "instruction", "success"]
+__all__ = [
+    "FAMILIES",
+    "WORDS",
+    "Scene",
+    "TabletopConfig",
+    "TabletopEnv",
+    "clip_action",
+    "instruction",
+    "success",
+]
 
 ACTION_DIM = 7
 CONTACT_TOL = 1e-6  # fingers this close to a block side count as touching it
@@ -110,15 +119,15 @@ def _exit_distance(rel: np.ndarray, d: np.ndarray, h: float) -> float:
     return max(0.0, float(t))
 
 
-def _push(scene: Scene, old_xy: np.ndarray) -> None:
-    """Push blocks that the fingers moved into (step 2 of the module docstring), in place."""
-    g = scene.gripper_pos  # (3,)
+def _pushed(scene: Scene, old_xy: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Block positions (N, 3) after the fingers move horizontally from ``old_xy`` (2,) to
+    ``g`` (3,), ignoring the table edge; the scene is not changed."""
+    pos = scene.block_pos.copy()  # (N, 3)
     move = g[:2] - old_xy  # (2,)
     dist = float(np.linalg.norm(move))
     if dist < 1e-9:
-        return
+        return pos
     d = move / dist  # (2,) unit push direction
-    pos = scene.block_pos  # (N, 3), edited in place
     free = [i for i in range(scene.n_blocks) if i != scene.held]
     reach = HALF + GRIPPER_RADIUS
     queue = []
@@ -141,7 +150,35 @@ def _push(scene: Scene, old_xy: np.ndarray) -> None:
             if np.abs(rel).max() < BLOCK_SIZE - SETTLE_TOL and np.dot(d, rel) < 0:
                 pos[j, :2] += _exit_distance(rel, d, BLOCK_SIZE) * d
                 queue.append(j)
-    pos[free, :2] = np.clip(pos[free, :2], HALF, 1.0 - HALF)
+    return pos
+
+
+def _on_table(pos: np.ndarray) -> bool:
+    """Every block footprint (pos (N, 3)) lies inside the table."""
+    xy = pos[:, :2]
+    return bool(((xy >= HALF - CONTACT_TOL) & (xy <= 1.0 - HALF + CONTACT_TOL)).all())
+
+
+def _push(scene: Scene, old_xy: np.ndarray) -> None:
+    """Push blocks that the fingers moved into (step 2 of the module docstring), in place.
+
+    The table edge stops pushed blocks, and with them the fingers: if the full move
+    would push a block off the table, the horizontal move is shortened (bisection)
+    to the longest one that keeps every block on the table.
+    """
+    g = scene.gripper_pos.copy()  # (3,)
+    pos = _pushed(scene, old_xy, g)  # (N, 3)
+    if not _on_table(pos):
+        move = g[:2] - old_xy  # (2,)
+        lo, hi = 0.0, 1.0  # fraction of the move: lo is feasible, hi is not
+        for _ in range(20):
+            mid = (lo + hi) / 2
+            g[:2] = old_xy + mid * move
+            lo, hi = (mid, hi) if _on_table(_pushed(scene, old_xy, g)) else (lo, mid)
+        g[:2] = old_xy + lo * move
+        pos = _pushed(scene, old_xy, g)
+    scene.gripper_pos = g
+    scene.block_pos = pos
 
 
 def _has_block_on_top(scene: Scene, i: int) -> bool:
@@ -218,6 +255,13 @@ class TabletopEnv:
         rng = np.random.default_rng([int(seed), FAMILIES.index(family)])
         self._scene = sample_scene(rng, family)
         return self._scene.copy()
+
+    def set_scene(self, scene: Scene) -> Scene:
+        """Continue from a given scene (e.g. one recorded in a demo); returns a copy of it."""
+        if not isinstance(scene, Scene):
+            raise ValueError(f"set_scene: expected a Scene, got {type(scene).__name__}")
+        self._scene = scene.copy()
+        return scene.copy()
 
     def step(self, action) -> Scene:
         """Apply one 7-D action (see the module docstring) and return the new scene."""

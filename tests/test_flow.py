@@ -1,0 +1,171 @@
+"""Flow matching against closed forms (SPEC §2: t = 0 is noise, t = 1 is data)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from unildr_lab import flow
+
+SHAPES = [(3,), (2, 5), (4, 2, 3)]
+METHODS = ["euler", "midpoint", "heun"]
+
+
+def pair(shape, dtype=torch.float64):
+    g = torch.Generator().manual_seed(7)
+    return torch.randn(shape, generator=g, dtype=dtype), torch.randn(shape, generator=g, dtype=dtype)
+
+
+# --- interpolation and target -------------------------------------------------------------------
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_interpolation_endpoints(shape):
+    eps, data = pair(shape)
+    assert torch.equal(flow.interpolate(eps, data, 0.0), eps)           # t = 0 is noise
+    assert torch.equal(flow.interpolate(eps, data, 1.0), data)          # t = 1 is data
+    assert torch.equal(flow.interpolate(eps, data, torch.tensor(0.0)), eps)
+    assert torch.equal(flow.interpolate(eps, data, torch.ones(shape[0])), data)
+    mid = flow.interpolate(eps, data, 0.25)
+    torch.testing.assert_close(mid, 0.75 * eps + 0.25 * data)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_per_batch_time(shape):
+    eps, data = pair(shape)
+    t = torch.linspace(0, 1, shape[0], dtype=torch.float64)
+    z = flow.interpolate(eps, data, t)
+    for b in range(shape[0]):
+        torch.testing.assert_close(z[b], (1 - t[b]) * eps[b] + t[b] * data[b])
+    assert torch.equal(z[0], eps[0])
+    assert torch.equal(z[-1], data[-1])
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_velocity_target_is_the_path_derivative(shape):
+    eps, data = pair(shape)
+    v = flow.velocity_target(eps, data)
+    assert torch.equal(v, data - eps)
+    h = 1e-6
+    for t in (0.1, 0.5, 0.9):
+        fd = (flow.interpolate(eps, data, t + h) - flow.interpolate(eps, data, t - h)) / (2 * h)
+        torch.testing.assert_close(fd, v, rtol=1e-6, atol=1e-6)
+
+
+def test_shape_errors():
+    eps, data = pair((3, 4))
+    with pytest.raises(ValueError, match=r"noise \(3, 4\) and data \(3, 5\)"):
+        flow.interpolate(eps, torch.zeros(3, 5, dtype=eps.dtype), 0.5)
+    with pytest.raises(ValueError, match="differ in shape"):
+        flow.velocity_target(eps, data[:2])
+    with pytest.raises(ValueError, match="t has 2 entries for a batch of 3"):
+        flow.interpolate(eps, data, torch.rand(2))
+
+
+# --- the integrator -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("steps", [1, 3, 10])
+@pytest.mark.parametrize("shape", SHAPES)
+def test_constant_velocity_is_exact(method, steps, shape):
+    """The straight path of flow matching: every solver lands on the data."""
+    eps, data = pair(shape)
+    v = flow.velocity_target(eps, data)
+    z1 = flow.integrate(lambda z, t: v, eps, steps, method)
+    torch.testing.assert_close(z1, data, rtol=0, atol=1e-12)
+
+
+def grow(z, t):
+    """dz/dt = 2 t z: z(t) = eps * exp(t^2) (depends on t, so it checks the times passed)."""
+    return 2 * t.reshape(-1, *[1] * (z.dim() - 1)) * z
+
+
+def rotate(z, t):
+    """dz/dt = (pi/2) J z on channel pairs: z(t) is eps rotated by pi t / 2, z(1) = J eps."""
+    x, y = z[..., 0::2], z[..., 1::2]
+    return math.pi / 2 * torch.stack((-y, x), dim=-1).flatten(-2)
+
+
+FIELDS = {
+    "grow": (grow, lambda eps: eps * math.e),
+    "rotate": (rotate, lambda eps: torch.stack((-eps[..., 1::2], eps[..., 0::2]), -1).flatten(-2)),
+}
+
+
+def error(field, method, steps, shape=(4, 6)):
+    fn, exact = FIELDS[field]
+    eps, _ = pair(shape)
+    return float((flow.integrate(fn, eps, steps, method) - exact(eps)).abs().max())
+
+
+@pytest.mark.parametrize("field", FIELDS)
+@pytest.mark.parametrize("method,steps,tol", [("euler", 400, 5e-2), ("midpoint", 100, 1e-3),
+                                              ("heun", 100, 1e-3)])
+def test_reaches_the_closed_form_endpoint(field, method, steps, tol):
+    assert error(field, method, steps) < tol
+
+
+@pytest.mark.parametrize("field", FIELDS)
+@pytest.mark.parametrize("method,order", [("euler", 1), ("midpoint", 2), ("heun", 2)])
+def test_convergence_order(field, method, order):
+    """Halving the step divides the error by about 2 ** order."""
+    ratio = error(field, method, 40) / error(field, method, 80)
+    assert 2 ** order * 0.85 < ratio < 2 ** order * 1.15
+
+
+@pytest.mark.parametrize("field", FIELDS)
+@pytest.mark.parametrize("method", ["midpoint", "heun"])
+def test_second_order_beats_euler(field, method):
+    assert error(field, method, 10) < 0.1 * error(field, "euler", 10)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("shape", SHAPES)
+def test_trajectory(method, shape):
+    eps, _ = pair(shape)
+    traj = flow.integrate(grow, eps, 5, method, return_trajectory=True)
+    assert traj.shape == (6, *shape)
+    assert torch.equal(traj[0], eps)
+    assert torch.equal(traj[-1], flow.integrate(grow, eps, 5, method))
+
+
+@pytest.mark.parametrize("method,evals", [("euler", 1), ("midpoint", 2), ("heun", 2)])
+def test_time_passed_to_velocity(method, evals):
+    """velocity_fn gets t as (B,), the same for every row, at the solver's nodes in [0, 1]."""
+    eps, _ = pair((3, 2))
+    seen = []
+
+    def fn(z, t):
+        assert t.shape == (3,) and t.dtype == eps.dtype
+        assert torch.equal(t, t[:1].expand(3))
+        seen.append(float(t[0]))
+        return z
+
+    flow.integrate(fn, eps, 4, method)
+    assert len(seen) == 4 * evals
+    expected = {"euler": [0, .25, .5, .75], "midpoint": [0, .125, .25, .375, .5, .625, .75, .875],
+                "heun": [0, .25, .25, .5, .5, .75, .75, 1.0]}[method]
+    assert seen == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("method", ["rk4", "Euler", ""])
+def test_bad_method(method):
+    with pytest.raises(ValueError, match="method must be one of"):
+        flow.integrate(grow, torch.zeros(2, 3), 4, method)
+
+
+@pytest.mark.parametrize("steps", [0, -3, 2.5, True])
+def test_bad_steps(steps):
+    with pytest.raises(ValueError, match="steps must be a positive integer"):
+        flow.integrate(grow, torch.zeros(2, 3), steps)
+
+
+@pytest.mark.parametrize("method", ["euler", "midpoint"])
+def test_against_torchdiffeq(method):
+    torchdiffeq = pytest.importorskip("torchdiffeq")
+    eps, _ = pair((3, 4))
+    grid = torch.linspace(0, 1, 9, dtype=eps.dtype)
+    ref = torchdiffeq.odeint(lambda t, z: grow(z, t.expand(z.shape[0])), eps, grid, method=method)
+    ours = flow.integrate(grow, eps, 8, method, return_trajectory=True)
+    torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-10)

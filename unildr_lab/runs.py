@@ -1,0 +1,88 @@
+"""One training run = task x variant x seed: the glue between tasks, model, trainer, checkpoints.
+
+Used by the ``train`` / ``evaluate`` commands, by ``reproduce`` and by the notebooks.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from .checkpoint import load_model, write_json
+from .config import UniLaDiRConfig
+from .model import UniLaDiR
+from .tasks import get_task
+from .train import TrainConfig, Trainer
+from .variants import get_variant
+
+# Model and training presets of each toy (shared by every variant of that task).
+MODEL_PRESETS = {
+    "pointer-chase": dict(hidden_size=128, num_layers=4, num_heads=4, d_latent=32, n_query=4,
+                          max_blocks=8, max_answer_tokens=4, max_target_tokens=32),
+}
+TRAIN_PRESETS = {
+    "pointer-chase": dict(steps=600, batch_size=32, lr=1e-3),
+}
+
+
+def model_config(task, variant: str, backbone: str = "tiny", **overrides) -> UniLaDiRConfig:
+    v = get_variant(variant, task.name)
+    base = dict(MODEL_PRESETS[task.name])
+    base.update(vocab_size=len(task.vocab), feature_dims=task.feature_dims, backbone=backbone,
+                **task.model_fields())
+    base.update(v.overrides)
+    base.update(overrides)
+    return UniLaDiRConfig(**base)
+
+
+def method_loss(model: UniLaDiR, batch, step: int, total_steps: int):
+    """The joint objective; for separate-stage, stage 1 (first half) trains without diffusion."""
+    stage1 = model.cfg.schedule == "separate-stage" and step < total_steps // 2
+    return model.loss(batch, diffusion=not stage1)
+
+
+def stage_switch(total_steps: int):
+    def on_step(model: UniLaDiR, step: int) -> None:
+        if model.cfg.schedule == "separate-stage" and step == total_steps // 2:
+            model.fix_encoder()
+    return on_step
+
+
+def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int | None = None,
+          backbone: str = "tiny", resume: bool = False, progress: bool = True,
+          eval_n: int = 0, stop_at: int | None = None, task=None, **train_overrides):
+    """Train one run; writes ``out/{model.safetensors, config.json, metrics.json}``. Returns the model."""
+    import torch
+
+    task = task or get_task(task_name)
+    torch.manual_seed(seed)                          # the initial weights depend on the seed
+    cfg = model_config(task, variant, backbone)
+    model = UniLaDiR(cfg)
+    tcfg = TrainConfig(**{**TRAIN_PRESETS[task.name], "seed": seed, "progress": progress,
+                          **({"steps": steps} if steps else {}), **train_overrides})
+    eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None
+    trainer = Trainer(model, tcfg, batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
+                      loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
+                      eval_fn=eval_fn, on_step=stage_switch(tcfg.steps),
+                      extra_config={"task": task.name, "variant": variant, "seed": seed,
+                                    "task_config": asdict(task.cfg)})
+    t0 = time.perf_counter()
+    res = trainer.fit(resume=resume, stop_at=stop_at)
+    if out is not None:
+        write_json(Path(out) / "metrics.json", {"task": task.name, "variant": variant, "seed": seed,
+                                                "steps": res.step, "train_seconds": res.seconds,
+                                                "wall_seconds": time.perf_counter() - t0,
+                                                "history": res.history, "evals": res.evals})
+    return model
+
+
+def _summary(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if k != "correct"}
+
+
+def load_run(folder: Path):
+    """``(model, task, config_json)`` of a checkpoint folder written by :func:`train`."""
+    model, cfg_json = load_model(folder)
+    task = get_task(cfg_json["task"], **cfg_json.get("task_config", {}))
+    return model, task, cfg_json

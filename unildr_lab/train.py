@@ -1,0 +1,179 @@
+"""A model-agnostic trainer (minGPT style: it knows nothing of the model).
+
+It takes a model, ``batch_fn(step) -> batch`` (a pure function of the step, so a resumed
+run sees the same data), and ``loss_fn(model, batch, step) -> LossTerms``. AdamW, linear
+warm-up then cosine decay, gradient clipping at 1.0 (paper Table 9), optional bf16
+autocast, a progress bar, periodic evaluation and atomic checkpoints. ``resume=True``
+restores weights, optimizer moments, RNG state and step from the output folder and
+continues to the same result as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file
+from tqdm.auto import tqdm
+
+from .checkpoint import load_state, read_json, save_model, save_tensors, write_json
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 600
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    warmup_frac: float = 0.05
+    min_lr_frac: float = 0.0          # cosine decay to zero (paper, VLA)
+    clip: float = 1.0
+    bf16: bool = False
+    seed: int = 0
+    eval_every: int = 0               # 0: only at the end
+    ckpt_every: int = 200
+    log_every: int = 10
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError("TrainConfig.steps and batch_size must be >= 1")
+        if not 0 <= self.warmup_frac < 1:
+            raise ValueError("TrainConfig.warmup_frac must be in [0, 1)")
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up to ``lr`` over ``warmup_frac`` of the steps, then cosine to ``min_lr_frac * lr``."""
+    warm = int(cfg.warmup_frac * cfg.steps)
+    if step < warm:
+        return cfg.lr * (step + 1) / warm
+    progress = (step - warm) / max(1, cfg.steps - warm)
+    floor = cfg.min_lr_frac * cfg.lr
+    return floor + 0.5 * (cfg.lr - floor) * (1 + math.cos(math.pi * progress))
+
+
+@dataclass
+class TrainResult:
+    step: int
+    history: list[dict] = field(default_factory=list)
+    evals: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict, dict]:
+    state = opt.state_dict()
+    tensors, meta = {}, {"param_groups": state["param_groups"], "keys": {}}
+    for pid, st in state["state"].items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                tensors[f"opt.{pid}.{k}"] = v
+            else:
+                meta["keys"][f"{pid}.{k}"] = v
+    return tensors, meta
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict, meta: dict) -> None:
+    state: dict = {}
+    for name, v in tensors.items():
+        if name.startswith("opt."):
+            _, pid, k = name.split(".", 2)
+            state.setdefault(int(pid), {})[k] = v
+    for key, v in meta["keys"].items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+class Trainer:
+    def __init__(self, model: torch.nn.Module, cfg: TrainConfig, batch_fn: Callable,
+                 loss_fn: Callable, out: Path | None = None, eval_fn: Callable | None = None,
+                 extra_config: dict | None = None, on_step: Callable | None = None):
+        self.model, self.cfg = model, cfg
+        self.batch_fn, self.loss_fn, self.eval_fn = batch_fn, loss_fn, eval_fn
+        self.out = Path(out) if out is not None else None
+        self.extra_config = {"train": asdict(cfg), **(extra_config or {})}
+        self.on_step = on_step
+        params = [p for p in model.parameters() if p.requires_grad]
+        self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
+                                     betas=(0.9, 0.95))
+        self.result = TrainResult(step=0)
+
+    # --- checkpoints ---------------------------------------------------------------------
+    def save(self) -> None:
+        if self.out is None:
+            return
+        tensors, meta = _optimizer_tensors(self.opt)
+        tensors["rng.torch"] = torch.get_rng_state()
+        meta.update(step=self.result.step, history=self.result.history, evals=self.result.evals,
+                    seconds=self.result.seconds)
+        save_tensors(self.out / "trainer.safetensors", tensors)
+        write_json(self.out / "trainer.json", meta)
+        save_model(self.out, self.model, {**self.extra_config, "step": self.result.step})
+
+    def restore(self) -> bool:
+        """Resume from ``out`` if it holds a trainer state; returns whether it did."""
+        if self.out is None or not (self.out / "trainer.json").exists():
+            return False
+        meta = read_json(self.out / "trainer.json")
+        tensors = load_file(str(self.out / "trainer.safetensors"))
+        load_state(self.model, self.out)
+        _load_optimizer(self.opt, tensors, meta)
+        torch.set_rng_state(tensors["rng.torch"])
+        self.result = TrainResult(step=meta["step"], history=meta["history"], evals=meta["evals"],
+                                  seconds=meta["seconds"])
+        return True
+
+    # --- the loop ------------------------------------------------------------------------
+    def fit(self, resume: bool = False, stop_at: int | None = None) -> TrainResult:
+        """Train to ``cfg.steps`` (or stop early at ``stop_at``, leaving a resumable checkpoint)."""
+        cfg = self.cfg
+        if resume:
+            self.restore()
+        else:
+            torch.manual_seed(cfg.seed)
+        model = self.model
+        model.train()
+        end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+        bar = tqdm(range(self.result.step, end), initial=self.result.step, total=cfg.steps,
+                   disable=not cfg.progress, desc="train", leave=False)
+        t0 = time.perf_counter()
+        for step in bar:
+            for g in self.opt.param_groups:
+                g["lr"] = lr_at(cfg, step)
+            if self.on_step is not None:
+                self.on_step(model, step)
+            batch = self.batch_fn(step)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                terms = self.loss_fn(model, batch, step)
+            self.opt.zero_grad(set_to_none=True)
+            terms.total.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+            self.opt.step()
+            self.result.step = step + 1
+            if step % cfg.log_every == 0 or step + 1 == cfg.steps:
+                row = {"step": step, "lr": lr_at(cfg, step), "grad_norm": float(gnorm),
+                       **terms.floats()}
+                self.result.history.append(row)
+                bar.set_postfix(loss=f"{row['total']:.3f}")
+            if self.eval_fn is not None and cfg.eval_every and (step + 1) % cfg.eval_every == 0:
+                self._evaluate()
+            if self.out is not None and cfg.ckpt_every and (step + 1) % cfg.ckpt_every == 0:
+                self.result.seconds += time.perf_counter() - t0
+                t0 = time.perf_counter()
+                self.save()
+        self.result.seconds += time.perf_counter() - t0
+        if self.result.step >= cfg.steps and self.eval_fn is not None:
+            self._evaluate()
+        self.save()
+        model.eval()
+        return self.result
+
+    def _evaluate(self) -> None:
+        self.model.eval()
+        rec = {"step": self.result.step, **self.eval_fn(self.model)}
+        self.result.evals.append(rec)
+        self.model.train()
