@@ -226,8 +226,10 @@ def test_zero_one_many_blocks(K):
     mask, segs = M.continuation_mask(2, 2, K, [1] * max(K - 1, 0), [True] * max(K - 1, 0), 3, True)
     expected = ["input", *(["clean"] if K else []), *["target", "clean"] * max(K - 1, 0), "output"]
     assert [s.kind for s in segs] == expected
-    assert [s.step for s in segs] == [None, *[s.step for s in segs[1:-1]], None]
+    assert segs[0].step is None and segs[-1].step is None
     assert [s.step for s in segs if s.kind == "clean"] == list(range(1, K + 1))
+    assert [s.step for s in segs if s.kind == "target"] == list(range(2, K + 1))
+    assert mask.shape[0] == 2 + 2 * K + max(K - 1, 0) + 3
     _, dsegs = M.diffusion_mask(2, 2, K)
     assert [s.kind for s in dsegs] == ["input"] + ["noisy", "clean"] * K
 
@@ -356,8 +358,6 @@ def test_masks_are_fresh_tensors():
     assert bool(b.diagonal().all())
 
 
-@pytest.mark.xfail(strict=True, reason="masks.py returns the lru_cache'd segment list itself; "
-                   "mutating it corrupts every later call with the same lengths")
 def test_segments_are_fresh_lists():
     # lengths outside the random strategies, and the cache repaired, so no other test is hit
     _, segs = M.diffusion_mask(7, 5, 1)

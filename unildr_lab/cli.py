@@ -1,16 +1,84 @@
-"""The ``unildr-lab`` command line (SPEC §7)."""
+"""The ``unildr-lab`` command line (SPEC §7): train, evaluate, variants."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+from pathlib import Path
 
 from . import __version__
 
 
+def _cmd_train(args) -> int:
+    from .runs import train
+
+    out = Path(args.out)
+    train(args.task, args.variant, args.seed, out, steps=args.steps, backbone=args.backbone,
+          resume=args.resume, progress=not args.quiet, eval_n=args.eval_n)
+    metrics = json.loads((out / "metrics.json").read_text())
+    last = metrics["history"][-1] if metrics["history"] else {}
+    print(f"trained {args.task}/{args.variant} seed {args.seed}: {metrics['steps']} steps in "
+          f"{metrics['train_seconds']:.1f} s, final loss {last.get('total', float('nan')):.4f} -> {out}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from .checkpoint import write_json
+    from .runs import load_run
+
+    model, task, cfg_json = load_run(Path(args.checkpoint))
+    data_seed = args.data_seed if args.data_seed is not None else 10_000 + int(cfg_json.get("seed", 0))
+    res = task.evaluate(model, n=args.n, data_seed=data_seed, intervention=args.intervention,
+                        progress=not args.quiet)
+    res = {"checkpoint": str(args.checkpoint), "task": task.name,
+           "variant": cfg_json.get("variant"), "train_seed": cfg_json.get("seed"), **res}
+    shown = {k: v for k, v in res.items() if k not in ("correct",)}
+    print(json.dumps(shown, indent=2))
+    if args.json:
+        write_json(Path(args.json), res)
+    return 0
+
+
+def _cmd_variants(args) -> int:
+    from .variants import VARIANTS
+
+    for v in VARIANTS.values():
+        print(f"{v.name:24s} {v.analysis:10s} {','.join(v.tasks):24s} {v.summary}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from .variants import INTERVENTIONS, VARIANTS
+
     p = argparse.ArgumentParser(prog="unildr-lab", description=__doc__)
     p.add_argument("--version", action="version", version=f"unildr-lab {__version__}")
-    p.add_subparsers(dest="command", metavar="COMMAND")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    t = sub.add_parser("train", help="train one task x variant x seed")
+    t.add_argument("--task", default="pointer-chase", choices=("pointer-chase", "tabletop"))
+    t.add_argument("--variant", default="unildr", choices=sorted(VARIANTS))
+    t.add_argument("--backbone", default="tiny", choices=("tiny", "janus-tiny", "janus"))
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--steps", type=int, default=None, help="training steps (default: the task preset)")
+    t.add_argument("--out", required=True, help="output folder")
+    t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    t.add_argument("--eval-n", type=int, default=0, help="evaluate on N held-out examples at the end")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("evaluate", help="evaluate a checkpoint; prints and writes JSON")
+    e.add_argument("checkpoint")
+    e.add_argument("--data-seed", type=int, default=None,
+                   help="seed of the evaluation data (default 10000 + train seed; never a training seed)")
+    e.add_argument("--n", type=int, default=500)
+    e.add_argument("--intervention", default="intact", choices=INTERVENTIONS)
+    e.add_argument("--json", default=None, help="write the results to this JSON file")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_cmd_evaluate)
+
+    v = sub.add_parser("variants", help="list the named variants (ablation presets)")
+    v.set_defaults(func=_cmd_variants)
     return p
 
 
@@ -20,4 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return args.func(args)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"unildr-lab {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

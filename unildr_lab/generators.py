@@ -42,6 +42,9 @@ Predict = Callable[[Tensor, Tensor], Tensor]
 class FlowGenerator:
     name = "flow"
 
+    def trajectory_length(self, steps: int) -> int:
+        return steps + 1
+
     def training_inputs(self, z_star: Tensor) -> NoisyBlocks:
         z_star = z_star.detach()                                          # sg(z*)
         eps = torch.randn_like(z_star)                                    # eps_i ~ N(0, I)
@@ -61,6 +64,9 @@ class RegressionGenerator:
         if name not in ("l2", "cosine"):
             raise ValueError(f"regression generator must be 'l2' or 'cosine', got {name!r}")
         self.name = name
+
+    def trajectory_length(self, steps: int) -> int:
+        return 2          # the fixed input, then the one-shot prediction
 
     def training_inputs(self, z_star: Tensor) -> NoisyBlocks:
         z_star = z_star.detach()

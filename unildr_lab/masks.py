@@ -125,8 +125,8 @@ class _Layout:
         self.cursor += length
         return len(self.segments) - 1
 
-    def build(self) -> tuple[Tensor, list[Segment]]:
-        return _build(self.segments, self.reads), list(self.segments)
+    def build(self) -> tuple[Tensor, tuple[Segment, ...]]:
+        return _build(self.segments, self.reads), tuple(self.segments)
 
 
 # --- the three passes ------------------------------------------------------------------------
@@ -148,7 +148,7 @@ def latent_encoding_mask(step_lengths, n_query: int) -> tuple[Tensor, list[Segme
         raise ValueError("step_lengths must hold at least one step")
     steps = _lengths("step_lengths", steps, len(steps))
     mask, segs = _encoding(steps, n_query)
-    return mask.clone(), segs
+    return mask.clone(), list(segs)
 
 
 @lru_cache(maxsize=4096)
@@ -191,7 +191,7 @@ def continuation_mask(x_len: int, n_query: int, n_blocks: int, target_lengths, t
     tl, tt = _check_continuation(x_len, n_query, n_blocks, target_lengths, target_is_text, y_len,
                                  max(n_blocks - 1, 0))
     mask, segs = _continuation(x_len, n_query, n_blocks, tl, tt, y_len, bool(y_is_text), "next")
-    return mask.clone(), segs
+    return mask.clone(), list(segs)
 
 
 def reconstruction_mask(x_len: int, n_query: int, n_blocks: int, target_lengths, target_is_text,
@@ -204,7 +204,7 @@ def reconstruction_mask(x_len: int, n_query: int, n_blocks: int, target_lengths,
     tl, tt = _check_continuation(x_len, n_query, n_blocks, target_lengths, target_is_text, y_len,
                                  n_blocks)
     mask, segs = _continuation(x_len, n_query, n_blocks, tl, tt, y_len, bool(y_is_text), "own")
-    return mask.clone(), segs
+    return mask.clone(), list(segs)
 
 
 def prefix_mask(x_len: int, n_query: int, n_blocks: int, y_len: int,
@@ -213,7 +213,7 @@ def prefix_mask(x_len: int, n_query: int, n_blocks: int, y_len: int,
     no target streams (used to decode an output from a given chain, and by ``frozen``)."""
     _check_continuation(x_len, n_query, n_blocks, (), (), y_len, 0)
     mask, segs = _continuation(x_len, n_query, n_blocks, (), (), y_len, bool(y_is_text), "none")
-    return mask.clone(), segs
+    return mask.clone(), list(segs)
 
 
 @lru_cache(maxsize=4096)
@@ -233,7 +233,7 @@ def diffusion_mask(x_len: int, n_query: int, n_blocks: int) -> tuple[Tensor, lis
     _positive("n_query", n_query)
     _non_negative("n_blocks", n_blocks)
     mask, segs = _diffusion(x_len, n_query, n_blocks)
-    return mask.clone(), segs
+    return mask.clone(), list(segs)
 
 
 # --- positions and batching ------------------------------------------------------------------

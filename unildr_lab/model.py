@@ -46,7 +46,7 @@ class LossTerms:
     total: Tensor
 
     def floats(self) -> dict[str, float]:
-        return {k: float(getattr(self, k)) for k in ("cont", "out", "stop", "diff", "total")}
+        return {k: float(getattr(self, k).detach()) for k in ("cont", "out", "stop", "diff", "total")}
 
 
 def output_length(cfg: UniLaDiRConfig, ex: Example) -> int:

@@ -33,7 +33,8 @@ class Generation:
     stop_probs:   per example (K_b + 1,) probability of <bot> at each decision
     answers:      text tasks: per example the greedy answer ids (without <eot>)
     actions:      action tasks: (B, H, action_dim)
-    trajectories: with return_trajectory: per example (K_b, steps + 1, Q, d_latent)
+    trajectories: with return_trajectory: per example (K_b, T, Q, d_latent), T = steps + 1
+                  for flow (t = 0, 1/steps, ..., 1), T = 2 for the l2/cosine regressors
     """
 
     latents: list[Tensor]
@@ -211,6 +212,8 @@ def generate(model, examples: list[Example], steps: int | None = None, method: s
     probs = [[] for _ in range(B)]
     latents = [[] for _ in range(B)]
     trajs = [[] for _ in range(B)]
+    if force_blocks is not None and len(force_blocks) != B:
+        raise ValueError(f"force_blocks has {len(force_blocks)} entries for {B} examples")
     forced = None if force_blocks is None else torch.tensor(force_blocks, device=dev)
 
     def decide(h: Tensor) -> Tensor:
@@ -240,8 +243,9 @@ def generate(model, examples: list[Example], steps: int | None = None, method: s
                      n_blocks=n_blocks.cpu(), stop_probs=[torch.stack(p) for p in probs]
                      if cfg.reasoning else [torch.zeros(0) for _ in range(B)])
     if return_trajectory:
-        gen.trajectories = [torch.stack(t) if t else like.new_zeros(0, steps + 1, cfg.n_query,
-                                                                     cfg.d_latent) for t in trajs]
+        T = model.generator.trajectory_length(steps)
+        gen.trajectories = [torch.stack(t) if t else like.new_zeros(0, T, cfg.n_query, cfg.d_latent)
+                            for t in trajs]
     if decode_output:
         gen.answers, gen.actions = _decode_output(model, prefix, generator)
     return gen

@@ -52,6 +52,21 @@ class KVCache:
         return KVCache([(k[index], v[index]) for k, v in self.layers])
 
 
+def check_expert_ids(expert_ids: Tensor | None, B: int, L: int, n_experts: int) -> Tensor | None:
+    """``expert_ids`` as (B, L) int64 with values in [0, n_experts), or None."""
+    if expert_ids is None:
+        return None
+    if expert_ids.dim() == 1:
+        expert_ids = expert_ids.unsqueeze(0).expand(B, -1)
+    if expert_ids.shape != (B, L):
+        raise BackboneError(f"expert_ids must be ({L},) or ({B}, {L}), got {tuple(expert_ids.shape)}")
+    if expert_ids.numel() and (int(expert_ids.min()) < 0 or int(expert_ids.max()) >= n_experts):
+        raise BackboneError(f"expert_ids must lie in [0, {n_experts}) for a backbone with "
+                            f"{n_experts} expert(s), got values in [{int(expert_ids.min())}, "
+                            f"{int(expert_ids.max())}]")
+    return expert_ids
+
+
 def check_inputs(inputs_embeds: Tensor, attn_mask: Tensor, hidden_size: int, max_positions: int,
                  position_ids: Tensor | None, past: int) -> tuple[Tensor, Tensor]:
     """Validate the protocol's arguments; return ``(mask (B, L, L_past + L), positions (B, L))``."""

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .base import KVCache, check_inputs
+from .base import KVCache, check_expert_ids, check_inputs
 
 
 @dataclass
@@ -146,8 +146,7 @@ class TinyTransformer(nn.Module):
         past_len = cache.length if cache is not None else 0
         mask, positions = check_inputs(inputs_embeds, attn_mask, self.hidden_size,
                                        self.max_positions, position_ids, past_len)
-        if expert_ids is not None and expert_ids.dim() == 1:
-            expert_ids = expert_ids.unsqueeze(0).expand(inputs_embeds.shape[0], -1)
+        expert_ids = check_expert_ids(expert_ids, *inputs_embeds.shape[:2], self.n_experts)
         x = inputs_embeds
         new_layers = []
         for i, block in enumerate(self.blocks):

@@ -6,9 +6,9 @@ target's row, in its second pixel row a white pixel at the column of the target'
 The question gives a start cell and a hop count h; the answer is the colour of the cell
 reached after following h pointers. ::
 
-    x  = [image patches (G*G, F); "start r c hops h"]
-    s_i = the cell after i hops, alternately as text ("at cell r c colour X") and as an
-          image (the grid with that cell highlighted: its bottom two pixel rows white)
+    x  = [image patches (G*G, F); "start r1c2 hops h"]
+    s_i = the cell after i hops, alternately as text ("at r0c3") and as an image
+          (the grid with that cell highlighted: its bottom two pixel rows white)
     y  = "X" (the colour after h hops)
 
 A chain of h steps, one per hop, is what the latent reasoner generates; a ``direct`` model
@@ -31,6 +31,8 @@ from torch import Tensor
 from ..chain import Example, Piece, Step
 from ..vocab import Vocab
 
+TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
+
 PALETTE = {
     "red": (220, 40, 40), "green": (40, 180, 60), "blue": (40, 80, 220),
     "yellow": (230, 210, 40), "purple": (150, 60, 190), "orange": (240, 140, 30),
@@ -40,7 +42,7 @@ PALETTE = {
 
 @dataclass
 class PointerChaseConfig:
-    grid: int = 4                 # G: the grid is G x G cells
+    grid: int = 3                 # G: the grid is G x G cells
     n_colours: int = 6
     cell_px: int = 6              # P: each cell is P x P pixels (P >= max(G, 3))
     min_hops: int = 1
@@ -64,8 +66,14 @@ class PointerChaseConfig:
 
     @property
     def words(self) -> list[str]:
-        nums = [str(i) for i in range(max(self.grid, self.max_hops + 1))]
-        return ["start", "hops", "at", "cell", "colour", *nums, *self.colours]
+        cells = [cell_word(r, c) for r in range(self.grid) for c in range(self.grid)]
+        hops = [str(h) for h in range(1, self.max_hops + 1)]
+        return ["start", "hops", "at", *cells, *hops, *self.colours]
+
+
+def cell_word(r: int, c: int) -> str:
+    """One token per cell ('r1c2'), so a cell is named by a single word."""
+    return f"r{r}c{c}"
 
 
 @dataclass
@@ -160,12 +168,11 @@ class PointerChase:
         cfg, v = self.cfg, self.vocab
         r0, c0 = puzzle.start
         x = [Piece("image", self.encoder(render(cfg, puzzle))),
-             Piece("text", v.encode(f"start {r0} {c0} hops {puzzle.hops}"))]
+             Piece("text", v.encode(f"start {cell_word(r0, c0)} hops {puzzle.hops}"))]
         steps = []
         for i, (r, c) in enumerate(puzzle.path(), start=1):
-            colour = cfg.colours[puzzle.colours[r, c]]
             if i % 2 == 1:
-                steps.append(Step("text", v.encode(f"at cell {r} {c} colour {colour}")))
+                steps.append(Step("text", v.encode(f"at {cell_word(r, c)}")))
             else:
                 steps.append(Step("image", self.encoder(render(cfg, puzzle, highlight=(r, c)))))
         r, c = puzzle.path()[-1]
@@ -174,13 +181,15 @@ class PointerChase:
                        meta={"hops": puzzle.hops, "answer": answer, "start": puzzle.start})
 
     def sample(self, n: int, seed: int, hops: int | None = None) -> list[Example]:
-        """``n`` examples, the same for the same seed."""
-        rng = np.random.default_rng(seed)
-        return [self.example(make_puzzle(self.cfg, rng, hops)) for _ in range(n)]
+        """``n`` held-out examples, the same for the same seed (a stream disjoint from training)."""
+        return self._draw(n, np.random.default_rng((EVAL_STREAM, seed)), hops)
 
     def batch(self, step: int, batch_size: int, seed: int) -> list[Example]:
         """Training batch number ``step``: a pure function of (seed, step), so resuming is exact."""
-        return self.sample(batch_size, seed=(seed * 1_000_003 + step) % (2**63))
+        return self._draw(batch_size, np.random.default_rng((TRAIN_STREAM, seed, step)), None)
+
+    def _draw(self, n: int, rng: np.random.Generator, hops: int | None) -> list[Example]:
+        return [self.example(make_puzzle(self.cfg, rng, hops)) for _ in range(n)]
 
     def is_correct(self, example: Example, answer_ids: Tensor) -> bool:
         return self.vocab.decode(answer_ids) == example.meta["answer"]

@@ -1,0 +1,512 @@
+"""``UniLaDiR`` end to end on a tiny configuration: the joint loss, gradients, packing,
+generation (cached = uncached), the ablation variants of SPEC §3.4 and bad input (SPEC §8)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from unildr_lab import UniLaDiR, UniLaDiRConfig
+from unildr_lab.backbones import BackboneError
+from unildr_lab.chain import ChainError, Example, Piece, Step
+
+BASE = dict(hidden_size=32, num_layers=2, num_heads=4, d_latent=16, vocab_size=24,
+            feature_dims={"image": 6, "state": 3}, max_positions=64, max_blocks=4,
+            max_answer_tokens=3)
+Q, DL = 4, 16
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny matrices: one thread is faster, and immune to other jobs on a 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def config(**kw) -> UniLaDiRConfig:
+    return UniLaDiRConfig(**{**BASE, **kw})
+
+
+def model_for(seed=0, **kw) -> UniLaDiR:
+    torch.manual_seed(seed)
+    return UniLaDiR(config(**kw))
+
+
+def step(modality: str, g: torch.Generator, n: int) -> Step:
+    if modality == "text":
+        return Step("text", torch.randint(5, 24, (1 + n % 3,), generator=g))
+    return Step(modality, torch.randn(1 + n % 2, BASE["feature_dims"][modality], generator=g))
+
+
+def example(n: int, K: int, g: torch.Generator, output: str = "text", horizon: int = 3) -> Example:
+    """Mixed text / image / state steps; x = question tokens + an image patch + a robot state."""
+    mods = ("text", "image", "state")
+    steps = [step(mods[(n + i) % 3], g, n + i) for i in range(K)]
+    x = [Piece("text", torch.randint(5, 24, (2 + n % 2,), generator=g)),
+         Piece("image", torch.randn(2, 6, generator=g)), Piece("state", torch.randn(1, 3, generator=g))]
+    y = (Piece("text", torch.randint(5, 24, (1 + n % 2,), generator=g)) if output == "text"
+         else Piece("action", torch.randn(horizon, 7, generator=g)))
+    return Example(x, steps, y)
+
+
+def batch(Ks=(0, 1, 2, 3, 4), seed=0, **kw) -> list[Example]:
+    g = torch.Generator().manual_seed(seed)
+    return [example(n, K, g, **kw) for n, K in enumerate(Ks)]
+
+
+# --- config -------------------------------------------------------------------------------------
+
+def test_defaults_follow_the_paper():
+    cfg = UniLaDiRConfig()
+    assert (cfg.n_query, cfg.d_latent) == (4, 512)
+    assert (cfg.lambda_y, cfg.lambda_diff) == (2.0, 5.0)
+    assert (cfg.generator, cfg.ode_steps, cfg.ode_method, cfg.action_steps) == ("flow", 10, "euler", 10)
+    assert (cfg.encoding, cfg.latent_target, cfg.schedule) == ("unified", "cont", "joint")
+    assert cfg.reasoning
+
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(generator="diffusion"), "generator must be one of"),
+    (dict(n_query=0), "n_query must be a positive integer"),
+    (dict(lambda_diff=-1.0), "lambda_diff"),
+    (dict(feature_dims={"audio": 4}), "unknown continuous modality 'audio'"),
+    (dict(latent_target="frozen"), "needs encoding='separate'"),
+])
+def test_config_validation(kw, match):
+    with pytest.raises(ValueError, match=match):
+        config(**kw)
+
+
+# --- the joint loss -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("lambdas", [{}, dict(lambda_y=0.5, lambda_stop=0.3, lambda_diff=1.7)])
+def test_loss_terms(lambdas):
+    model = model_for(**lambdas)
+    terms = model.loss(batch())
+    cfg = model.cfg
+    for name in ("cont", "out", "stop", "diff", "total"):
+        value = getattr(terms, name)
+        assert value.dim() == 0 and math.isfinite(value.item()) and value.item() >= 0, name
+    expected = (terms.cont + cfg.lambda_y * terms.out + cfg.lambda_stop * terms.stop
+                + cfg.lambda_diff * terms.diff)
+    torch.testing.assert_close(terms.total, expected)
+    assert all(getattr(terms, k).item() > 0 for k in ("cont", "out", "stop", "diff"))
+    terms.total.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_gradients_reach_the_encoder_from_continuation_not_from_diffusion():
+    model = model_for()
+    data = batch((2, 3, 1))
+    q = model.encoder.paths["unified"].query                       # (Q, D)
+    z = model.encode(data)
+    xs = model._x_embeds(data)
+    cont, out, _ = model._continuation(data, z, xs)
+    (g_cont,) = torch.autograd.grad(cont, q, retain_graph=True)
+    (g_out,) = torch.autograd.grad(out, q, retain_graph=True)
+    assert float(g_cont.abs().sum()) > 0 and float(g_out.abs().sum()) > 0
+    diff = model._diffusion(data, z, xs)
+    (g_diff,) = torch.autograd.grad(diff, q, allow_unused=True, retain_graph=True)
+    assert g_diff is None or float(g_diff.abs().sum()) == 0      # sg(z*): diffusion never reaches q
+    (g_zs,) = torch.autograd.grad(diff, z[0], allow_unused=True, retain_graph=True)
+    assert g_zs is None or float(g_zs.abs().sum()) == 0
+    w = model.backbone.blocks[0].experts[0].qkv.weight            # ... but it trains the backbone
+    (g_w,) = torch.autograd.grad(diff, w)
+    assert float(g_w.abs().sum()) > 0
+
+
+def test_encoding_is_independent_of_packing():
+    model = model_for().eval()
+    data = batch((3, 0, 2, 4, 1), seed=3)
+    with torch.no_grad():
+        together = model.encode(data)
+        for ex, zb in zip(data, together, strict=True):
+            alone = model.encode([ex])[0]
+            assert alone.shape == zb.shape == (ex.n_steps, Q, DL)
+            torch.testing.assert_close(zb, alone, rtol=0, atol=1e-5)
+
+
+def test_decode_is_independent_of_batching():
+    model = model_for().eval()
+    data = batch((3, 0, 2), seed=4)
+    chains = [torch.randn(ex.n_steps, Q, DL) for ex in data]
+    together = model.decode(data, chains)
+    for b, ex in enumerate(data):
+        alone = model.decode([ex], [chains[b]])
+        assert torch.equal(alone.answers[0], together.answers[b])
+
+
+# --- overfitting a fixed data set ---------------------------------------------------------------
+
+def overfit_data() -> list[Example]:
+    """8 examples, K = 1..3; x names the example and K, the answer is a function of the steps.
+
+    600 one-cycle AdamW steps learn it from every model seed tried (0-5), ~10 s on one core."""
+    g = torch.Generator().manual_seed(1)
+    data = []
+    for n in range(8):
+        K = 1 + n % 3
+        steps = []
+        for i in range(K):
+            m = ("text", "image", "state")[(n + i) % 3]
+            steps.append(Step("text", torch.tensor([10 + i, 14 + n % 4])) if m == "text"
+                         else Step(m, torch.randn(2 if m == "image" else 1, 6 if m == "image" else 3,
+                                                  generator=g)))
+        x = [Piece("text", torch.tensor([18 + n % 6, 5 + K])), Piece("image", torch.randn(1, 6, generator=g))]
+        data.append(Example(x, steps, Piece("text", torch.tensor([5 + (3 * n + K) % 19]))))
+    return data
+
+
+@pytest.fixture(scope="module")
+def trained(one_thread):
+    torch.manual_seed(0)
+    model = UniLaDiR(config())
+    data = overfit_data()
+    steps = 600
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-2, total_steps=steps, pct_start=0.1)
+    first = None
+    for _ in range(steps):
+        terms = model.loss(data)
+        opt.zero_grad()
+        terms.total.backward()
+        opt.step()
+        sched.step()
+        first = first if first is not None else terms.total.item()
+    model.eval()
+    with torch.no_grad():
+        last = model.loss(data).total.item()
+    return model, data, first, last
+
+
+def test_overfit(trained):
+    model, data, first, last = trained
+    assert last < first / 5
+    gen = model.generate(data, generator=torch.Generator().manual_seed(0))
+    assert gen.n_blocks.tolist() == [ex.n_steps for ex in data]     # the stop prediction is learned
+    for ex, p in zip(data, gen.stop_probs, strict=True):
+        assert p.shape == (ex.n_steps + 1,)
+    assert [a.tolist() for a in gen.answers] == [ex.output.data.tolist() for ex in data]
+
+
+# --- generation ---------------------------------------------------------------------------------
+
+def assert_same_generation(a, b):
+    assert torch.equal(a.n_blocks, b.n_blocks)
+    for za, zb in zip(a.latents, b.latents, strict=True):
+        torch.testing.assert_close(za, zb, rtol=0, atol=1e-5)
+    for pa, pb in zip(a.stop_probs, b.stop_probs, strict=True):
+        torch.testing.assert_close(pa, pb, rtol=0, atol=1e-5)
+    if a.answers is not None:
+        assert [x.tolist() for x in a.answers] == [x.tolist() for x in b.answers]
+    if a.actions is not None:
+        torch.testing.assert_close(a.actions, b.actions, rtol=0, atol=1e-5)
+
+
+def test_cached_equals_uncached_free_stopping(trained):
+    model, data, _, _ = trained
+    kw = dict(method="midpoint")
+    a = model.generate(data, generator=torch.Generator().manual_seed(5), **kw)
+    b = model.generate(data, generator=torch.Generator().manual_seed(5), use_cache=False, **kw)
+    assert_same_generation(a, b)
+    assert a.n_blocks.tolist() == [ex.n_steps for ex in data]
+
+
+@pytest.mark.parametrize("method", ["euler", "heun"])
+def test_cached_equals_uncached_forced(method):
+    model = model_for().eval()
+    data = batch((0, 1, 2, 3))
+    force = [2, 0, 3, 1]
+    a = model.generate(data, generator=torch.Generator().manual_seed(2), force_blocks=force, method=method)
+    b = model.generate(data, generator=torch.Generator().manual_seed(2), force_blocks=force, method=method,
+                       use_cache=False)
+    assert a.n_blocks.tolist() == force
+    assert_same_generation(a, b)
+    assert [p.shape[0] for p in a.stop_probs] == [k + 1 for k in force]
+
+
+def test_same_seed_same_generation_other_seed_other_latents():
+    model = model_for().eval()
+    data = batch((0, 1))
+    a = model.generate(data, generator=torch.Generator().manual_seed(9), force_blocks=[2, 2])
+    b = model.generate(data, generator=torch.Generator().manual_seed(9), force_blocks=[2, 2])
+    c = model.generate(data, generator=torch.Generator().manual_seed(10), force_blocks=[2, 2])
+    assert all(torch.equal(x, y) for x, y in zip(a.latents, b.latents, strict=True))
+    assert not torch.allclose(a.latents[0], c.latents[0])
+
+
+def test_a_batch_generates_as_if_alone():
+    """Examples that stop early keep running masked out: the l2 generator is deterministic, so
+    every example's chain and answer in a batch equal its own, alone."""
+    model = model_for(generator="l2").eval()
+    data = batch((0, 1, 3, 2), seed=6)
+    force = [0, 3, 1, 2]
+    together = model.generate(data, force_blocks=force)
+    for b, ex in enumerate(data):
+        alone = model.generate([ex], force_blocks=[force[b]])
+        torch.testing.assert_close(together.latents[b], alone.latents[0], rtol=0, atol=1e-5)
+        torch.testing.assert_close(together.stop_probs[b], alone.stop_probs[0], rtol=0, atol=1e-5)
+        assert torch.equal(together.answers[b], alone.answers[0])
+
+
+def test_trajectories(trained):
+    model, data, _, _ = trained
+    kw = dict(generator=torch.Generator().manual_seed(1), steps=4)
+    gen = model.generate(data, return_trajectory=True, **kw)
+    plain = model.generate(data, generator=torch.Generator().manual_seed(1), steps=4)
+    for b in range(len(data)):
+        K = int(gen.n_blocks[b])
+        assert gen.trajectories[b].shape == (K, 5, Q, DL)
+        assert torch.equal(gen.trajectories[b][:, -1], gen.latents[b])
+        torch.testing.assert_close(gen.latents[b], plain.latents[b], rtol=0, atol=1e-6)
+    first = torch.Generator().manual_seed(1)
+    noise = torch.randn(len(data), Q, DL, generator=first)          # the first block's noise, t = 0
+    for b in range(len(data)):
+        assert torch.equal(gen.trajectories[b][0, 0], noise[b])
+
+
+def test_decode_reproduces_generation(trained):
+    model, data, _, _ = trained
+    gen = model.generate(data, generator=torch.Generator().manual_seed(3))
+    dec = model.decode(data, gen.latents)
+    assert [a.tolist() for a in dec.answers] == [a.tolist() for a in gen.answers]
+    assert torch.equal(dec.n_blocks, gen.n_blocks)
+    uncached = model.decode(data, gen.latents, use_cache=False)
+    assert [a.tolist() for a in uncached.answers] == [a.tolist() for a in gen.answers]
+
+
+# --- variants (SPEC §3.4) -----------------------------------------------------------------------
+
+VARIANTS = {
+    "separate": (dict(encoding="separate"), {"text", "image", "state"}),
+    "unified-text-image": (dict(unified_modalities=("text", "image")), {"unified", "state"}),
+    "unified-image": (dict(unified_modalities=("image",)), {"unified", "text", "state"}),
+    "recon": (dict(latent_target="recon"), {"unified"}),
+    "frozen": (dict(latent_target="frozen", encoding="separate"), {"text", "image", "state"}),
+    "l2": (dict(generator="l2"), {"unified"}),
+    "cosine": (dict(generator="cosine"), {"unified"}),
+    "separate-stage": (dict(schedule="separate-stage"), {"unified"}),
+    "heun-5": (dict(ode_method="heun", ode_steps=5), {"unified"}),
+}
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_variant_runs(name):
+    kw, paths = VARIANTS[name]
+    model = model_for(**kw)
+    assert set(model.encoder.paths) == paths
+    data = batch((0, 1, 3, 2))
+    terms = model.loss(data)
+    assert all(math.isfinite(v) for v in terms.floats().values())
+    terms.total.backward()
+    assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in model.parameters())
+    model.eval()
+    gen = model.generate(data, generator=torch.Generator().manual_seed(0))
+    assert len(gen.latents) == len(data) and len(gen.answers) == len(data)
+    for b, z in enumerate(gen.latents):
+        assert z.shape == (int(gen.n_blocks[b]), Q, DL)
+        assert int(gen.n_blocks[b]) <= model.cfg.max_blocks
+    forced = model.generate(data, generator=torch.Generator().manual_seed(0), force_blocks=[1, 2, 0, 1])
+    uncached = model.generate(data, generator=torch.Generator().manual_seed(0), force_blocks=[1, 2, 0, 1],
+                              use_cache=False)
+    assert_same_generation(forced, uncached)
+
+
+def test_recon_targets_every_step():
+    """recon supervises every step (also step 1): cont > 0 even when every K is 1."""
+    data = batch((1, 1))
+    assert model_for(latent_target="recon").loss(data).cont.item() > 0
+    assert model_for(latent_target="cont").loss(data).cont.item() == 0
+
+
+def test_frozen_encoder_has_no_trainable_parameters():
+    model = model_for(latent_target="frozen", encoding="separate")
+    assert all(not p.requires_grad for p in model.encoder.parameters())
+    model.loss(batch((2, 3))).total.backward()
+    assert all(p.grad is None for p in model.encoder.parameters())
+    assert any(p.grad is not None for p in model.backbone.parameters())
+
+
+def perturb(module: torch.nn.Module, scale=0.05):
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(scale * torch.randn_like(p))
+
+
+def test_separate_stage_fix_encoder():
+    model = model_for(schedule="separate-stage")
+    data = batch((1, 2, 3))
+    stage1 = model.loss(data, diffusion=False)
+    assert stage1.diff.item() == 0
+    stage1.total.backward()
+    with torch.no_grad():
+        z0 = model.encode(data)
+        perturb(model.backbone)
+        z1 = model.encode(data)
+    assert not torch.allclose(z0[2], z1[2])                         # before: the live encoder
+    model.fix_encoder()
+    with torch.no_grad():
+        z2 = model.encode(data)
+        perturb(model.backbone)
+        perturb(model.embed.features)
+        perturb(model.encoder)
+        z3 = model.encode(data)
+    for a, b, c in zip(z1, z2, z3, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)          # the snapshot is the current state
+        assert torch.equal(b, c)                                     # ... and stays fixed
+    model.zero_grad()
+    model.loss(data).total.backward()
+    assert model.encoder.paths["unified"].query.grad is None
+
+
+def test_fix_encoder_needs_separate_stage():
+    with pytest.raises(ValueError, match="separate-stage"):
+        model_for().fix_encoder()
+
+
+def test_direct_baseline_has_no_chain():
+    model = model_for(reasoning=False)
+    assert model.encoder is None
+    data = batch((0, 2, 3))
+    terms = model.loss(data)
+    assert terms.diff.item() == 0 and terms.stop.item() == 0 and math.isfinite(terms.total.item())
+    terms.total.backward()
+    gen = model.eval().generate(data)
+    assert gen.n_blocks.tolist() == [0, 0, 0]
+    assert all(z.shape == (0, Q, DL) for z in gen.latents)
+
+
+def test_action_output_with_mot():
+    H = 3
+    model = model_for(output="action", mot=True, action_horizon=H)
+    assert model.backbone.n_experts == 2
+    data = batch((0, 1, 3), output="action", horizon=H)
+    terms = model.loss(data)
+    assert all(math.isfinite(v) for v in terms.floats().values())
+    terms.total.backward()
+    expert1 = model.backbone.blocks[0].experts[1].qkv.weight
+    assert expert1.grad is not None and float(expert1.grad.abs().sum()) > 0   # the action expert learns
+    model.eval()
+    gen = model.generate(data, generator=torch.Generator().manual_seed(0))
+    assert gen.answers is None and gen.actions.shape == (3, H, 7)
+    assert torch.isfinite(gen.actions).all()
+    kw = dict(force_blocks=[1, 0, 2])
+    a = model.generate(data, generator=torch.Generator().manual_seed(4), **kw)
+    b = model.generate(data, generator=torch.Generator().manual_seed(4), use_cache=False, **kw)
+    assert_same_generation(a, b)
+
+
+def test_regression_trajectories_have_one_shape():
+    model = model_for(generator="l2").eval()
+    gen = model.generate(batch((0, 1)), force_blocks=[0, 2], return_trajectory=True, steps=6)
+    assert gen.trajectories[0].shape[1:] == gen.trajectories[1].shape[1:]
+
+
+# --- bad input (SPEC §8) ------------------------------------------------------------------------
+
+def replace_input(ex: Example, j: int, piece: Piece) -> Example:
+    inputs = list(ex.inputs)
+    inputs[j] = piece
+    return Example(inputs, ex.steps, ex.output)
+
+
+def with_steps(ex: Example, steps) -> Example:
+    return Example(ex.inputs, list(steps), ex.output)
+
+
+def nan_at(t: torch.Tensor, value=float("nan")) -> torch.Tensor:
+    t = t.clone()
+    t.view(-1)[0] = value
+    return t
+
+
+def bad_cases():
+    ex = batch((2,))[0]
+    img = ex.inputs[1].data
+    return {
+        "width": (replace_input(ex, 1, Piece("image", torch.randn(2, 5))), ChainError,
+                  "image features have width 5, the model expects 6"),
+        "step-width": (with_steps(ex, [Step("state", torch.randn(1, 4))]), ChainError,
+                       "step 1 features: state features have width 4"),
+        "unknown-input": (replace_input(ex, 0, Piece("audio", torch.randn(2, 6))), ChainError,
+                          "unknown modality 'audio'"),
+        "unknown-step": (with_steps(ex, [Step("smell", torch.randn(1, 3))]), ChainError,
+                         "step 1: unknown modality 'smell'"),
+        "unconfigured": (with_steps(ex, [Step("pointcloud", torch.randn(3, 3))]), ChainError,
+                         "no feature width for modality 'pointcloud'"),
+        "nan-input": (replace_input(ex, 1, Piece("image", nan_at(img))), ChainError, "NaN or inf"),
+        "inf-input": (replace_input(ex, 1, Piece("image", nan_at(img, float("inf")))), ChainError,
+                      "NaN or inf"),
+        "nan-step": (with_steps(ex, [Step("state", nan_at(torch.randn(1, 3)))]), ChainError,
+                     "step 1 features: state features contain NaN or inf"),
+        "inf-target": (with_steps(ex, [Step("image", torch.randn(2, 6),
+                                            nan_at(torch.randn(2, 6), -float("inf")))]),
+                       ChainError, "step 1 target: image features contain NaN or inf"),
+        "too-long-chain": (with_steps(ex, [Step("text", torch.tensor([5, 6]))] * 5), ChainError,
+                           "chain has 5 steps, more than max_blocks=4"),
+        "token-range": (replace_input(ex, 0, Piece("text", torch.tensor([5, 24]))), ChainError,
+                        "token id out of range"),
+        "empty-step": (with_steps(ex, [Step("text", torch.zeros(0, dtype=torch.long))]), ChainError,
+                       "empty text segment"),
+        "wrong-output": (Example(ex.inputs, ex.steps, Piece("action", torch.randn(3, 7))), ValueError,
+                         "output is action, the model predicts text"),
+        "too-long-sequence": (replace_input(ex, 0, Piece("text", torch.full((70,), 5))), BackboneError,
+                              "max_positions=64"),
+    }
+
+
+BAD = bad_cases()
+
+
+@pytest.mark.parametrize("name", BAD)
+def test_bad_input_in_training(name):
+    ex, exc, match = BAD[name]
+    good = batch((1,), seed=5)[0]
+    with pytest.raises(exc, match=match):
+        model_for().loss([good, ex])
+
+
+@pytest.mark.parametrize("name", ["width", "unknown-input", "nan-input", "inf-input", "token-range",
+                                  "too-long-sequence"])
+def test_bad_input_in_generation(name):
+    ex, exc, match = BAD[name]
+    with pytest.raises(exc, match=match):
+        model_for().eval().generate([ex])
+
+
+def test_error_names_the_example():
+    ex, _, _ = BAD["nan-input"]
+    with pytest.raises(ChainError, match="example 1: input piece 1"):
+        model_for().loss([batch((1,))[0], ex])
+
+
+def test_empty_batch():
+    model = model_for()
+    with pytest.raises(ValueError, match="empty batch"):
+        model.loss([])
+    with pytest.raises(ValueError, match="empty batch"):
+        model.generate([])
+    with pytest.raises(ValueError, match="empty batch"):
+        model.decode([], [])
+
+
+def test_action_model_rejects_text_output_and_wrong_horizon():
+    model = model_for(output="action", mot=True, action_horizon=3)
+    text = batch((1,))
+    with pytest.raises(ValueError, match="output is text, the model predicts action"):
+        model.loss(text)
+    wrong = batch((1,), output="action", horizon=5)
+    with pytest.raises(ValueError, match="action chunk of 5 steps, the model predicts 3"):
+        model.loss(wrong)
+    bad_dim = Example(wrong[0].inputs, wrong[0].steps, Piece("action", torch.randn(3, 6)))
+    with pytest.raises(ChainError, match=r"actions must have shape \(H, 7\)"):
+        model.loss([bad_dim])
+
+
+def test_decode_needs_one_chain_per_example():
+    with pytest.raises(ValueError, match="2 chains for 1 examples"):
+        model_for().decode(batch((1,)), [torch.zeros(0, Q, DL)] * 2)
