@@ -73,6 +73,9 @@ class Example:
     steps: list[Step]
     output: Piece
     meta: dict = field(default_factory=dict)
+    # pieces the action stream reads before its queries: e.g. the robot state at the
+    # decision time, when a chain made at an earlier reasoning update is reused (SPEC §4)
+    output_context: list[Piece] = field(default_factory=list)
 
     @property
     def n_steps(self) -> int:
@@ -123,7 +126,13 @@ def validate_example(ex: Example, feature_dims: dict[str, int], vocab_size: int 
                              f"(allowed: {', '.join(MODALITIES)})")
         _check_tensor(f"step {i} features", s.modality, s.features, feature_dims, vocab_size)
         _check_tensor(f"step {i} target", s.modality, s.gt, feature_dims, vocab_size)
+    for j, p in enumerate(ex.output_context):
+        if p.modality not in MODALITIES:
+            raise ChainError(f"output context piece {j}: unknown modality '{p.modality}'")
+        _check_tensor(f"output context piece {j}", p.modality, p.data, feature_dims, vocab_size)
     y = ex.output
+    if ex.output_context and y.modality != "action":
+        raise ChainError("output_context is only read by an action output")
     if y.modality not in OUTPUTS:
         raise ChainError(f"output: unknown modality '{y.modality}' (allowed: {', '.join(OUTPUTS)})")
     if y.modality == "text":

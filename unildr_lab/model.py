@@ -50,8 +50,11 @@ class LossTerms:
 
 
 def output_length(cfg: UniLaDiRConfig, ex: Example) -> int:
-    """Length of the y stream: ``[<sot>; a_1..a_n]`` for text, H action queries for actions."""
-    return ex.output.length + 1 if cfg.output == "text" else cfg.action_horizon
+    """Length of the y stream: ``[<sot>; a_1..a_n]`` for text; for actions the output context
+    (e.g. the current robot state) followed by H action queries."""
+    if cfg.output == "text":
+        return ex.output.length + 1
+    return sum(p.length for p in ex.output_context) + cfg.action_horizon
 
 
 class UniLaDiR(nn.Module):
@@ -131,6 +134,12 @@ class UniLaDiR(nn.Module):
             n += len(ex.inputs)
         return out
 
+    def context_embeds(self, ex: Example) -> Tensor:
+        """The output context of an example, embedded as part of the output stream: (C, D)."""
+        if not ex.output_context:
+            return self.embed.latent_in.weight.new_zeros(0, self.cfg.hidden_size)
+        return torch.cat(self.embed.features.pieces(ex.output_context, kind="output"))
+
     def _run(self, p: Packed) -> Tensor:
         experts = p.experts if self.cfg.mot else None
         h = self.backbone(p.embeds, p.mask, p.positions, experts)              # (B, L, D)
@@ -195,8 +204,10 @@ class UniLaDiR(nn.Module):
                         canvas.put(b, seg, self.embed.text_stream(labels, "output"))
                         g.add("answer", canvas.flat(b, seg.start, seg.length), labels)
                     else:
-                        canvas.put(b, seg, act_in[b], expert=1)
-                        g.add("action", canvas.flat(b, seg.start, seg.length), act_v[b])
+                        ctx = self.context_embeds(ex)                               # (C, D)
+                        canvas.put(b, seg, torch.cat((ctx, act_in[b])), expert=1)
+                        g.add("action", canvas.flat(b, seg.start + ctx.shape[0], cfg.action_horizon),
+                              act_v[b])
         h = self._run(canvas.build())
         heads = self.heads
         total, count = h.new_zeros(()), 0

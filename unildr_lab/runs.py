@@ -16,21 +16,12 @@ from .tasks import get_task
 from .train import TrainConfig, Trainer
 from .variants import get_variant
 
-# Model and training presets of each toy (shared by every variant of that task).
-MODEL_PRESETS = {
-    "pointer-chase": dict(hidden_size=128, num_layers=4, num_heads=4, d_latent=32, n_query=4,
-                          max_blocks=8, max_answer_tokens=4, max_target_tokens=32),
-}
-TRAIN_PRESETS = {
-    "pointer-chase": dict(steps=600, batch_size=32, lr=1e-3),
-}
-
-
 def model_config(task, variant: str, backbone: str = "tiny", **overrides) -> UniLaDiRConfig:
+    """The config of ``variant`` on ``task``: the task's preset (shared by all its variants),
+    its vocabulary and feature widths, then the variant's fields, then ``overrides``."""
     v = get_variant(variant, task.name)
-    base = dict(MODEL_PRESETS[task.name])
-    base.update(vocab_size=len(task.vocab), feature_dims=task.feature_dims, backbone=backbone,
-                **task.model_fields())
+    base = dict(task.model_preset())
+    base.update(vocab_size=len(task.vocab), feature_dims=task.feature_dims, backbone=backbone)
     base.update(v.overrides)
     base.update(overrides)
     return UniLaDiRConfig(**base)
@@ -59,7 +50,7 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     torch.manual_seed(seed)                          # the initial weights depend on the seed
     cfg = model_config(task, variant, backbone)
     model = UniLaDiR(cfg)
-    tcfg = TrainConfig(**{**TRAIN_PRESETS[task.name], "seed": seed, "progress": progress,
+    tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
     eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None
     trainer = Trainer(model, tcfg, batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),

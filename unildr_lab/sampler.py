@@ -148,7 +148,10 @@ def _sample_block(model, prefix: Prefix, noise: Tensor, steps: int, method: str,
     return model.generator.sample(predict, noise, steps, method, return_trajectory)
 
 
-def _decode_output(model, prefix: Prefix, generator: torch.Generator | None):
+def decode_output(model, prefix: Prefix, examples: list[Example],
+                  generator: torch.Generator | None = None):
+    """Decode y from a prefix ``[x; z_1..z_K]``; the prefix is left as it was for actions (so a
+    policy can decode several decisions from one reasoning update). Returns (answers, actions)."""
     cfg = model.cfg
     B = prefix.next_pos.shape[0]
     dev = prefix.next_pos.device
@@ -173,12 +176,18 @@ def _decode_output(model, prefix: Prefix, generator: torch.Generator | None):
         return answers, None
     H, A = cfg.action_horizon, cfg.action_dim
     like = model.embed.latent_in.weight
+    ctx = [model.context_embeds(ex) for ex in examples]
+    if len({c.shape[0] for c in ctx}) > 1:
+        raise ValueError("examples of one batch must have output contexts of the same length")
+    ctx = torch.stack(ctx).to(dev)                                                  # (B, C, D)
+    C = ctx.shape[1]
     noise = torch.randn(B, H, A, generator=generator, dtype=like.dtype).to(dev)
-    full = torch.ones(H, H, dtype=torch.bool)
+    full = torch.ones(C + H, C + H, dtype=torch.bool)
 
     def velocity(a: Tensor, t: Tensor) -> Tensor:
-        h = prefix.run(model.embed.actions(a, t), full, update=False, expert=1)
-        return model.heads.action(h)
+        emb = torch.cat((ctx, model.embed.actions(a, t)), dim=1)                   # (B, C+H, D)
+        h = prefix.run(emb, full, update=False, expert=1)
+        return model.heads.action(h[:, C:])
 
     from .flow import integrate
     return None, integrate(velocity, noise, cfg.action_steps, "euler")
@@ -192,8 +201,23 @@ def _stop_prob(model, h: Tensor) -> Tensor:
 def generate(model, examples: list[Example], steps: int | None = None, method: str | None = None,
              max_blocks: int | None = None, return_trajectory: bool = False,
              generator: torch.Generator | None = None, use_cache: bool = True,
-             force_blocks: list[int] | None = None, decode_output: bool = True) -> Generation:
-    """Generate the latent chain with <bot> stopping, then the output (SPEC §3.3).
+             force_blocks: list[int] | None = None, decode: bool = True) -> Generation:
+    """Generate the latent chain with <bot> stopping, then the output (SPEC §3.3)."""
+    gen, prefix = generate_chain(model, examples, steps, method, max_blocks, return_trajectory,
+                                 generator, use_cache, force_blocks)
+    if decode:
+        gen.answers, gen.actions = decode_output(model, prefix, examples, generator)
+    return gen
+
+
+@torch.no_grad()
+def generate_chain(model, examples: list[Example], steps: int | None = None,
+                   method: str | None = None, max_blocks: int | None = None,
+                   return_trajectory: bool = False, generator: torch.Generator | None = None,
+                   use_cache: bool = True,
+                   force_blocks: list[int] | None = None) -> tuple[Generation, Prefix]:
+    """The latent chain only: returns the :class:`Generation` (no output yet) and the prefix
+    ``[x; z_1..z_K]`` to decode from (:func:`decode_output`).
 
     steps/method: ODE steps and solver of each block (default: the config's, Euler, 10).
     generator: a torch.Generator for the noise, so evaluations are paired across conditions.
@@ -246,20 +270,12 @@ def generate(model, examples: list[Example], steps: int | None = None, method: s
         T = model.generator.trajectory_length(steps)
         gen.trajectories = [torch.stack(t) if t else like.new_zeros(0, T, cfg.n_query, cfg.d_latent)
                             for t in trajs]
-    if decode_output:
-        gen.answers, gen.actions = _decode_output(model, prefix, generator)
-    return gen
+    return gen, prefix
 
 
-@torch.no_grad()
-def decode(model, examples: list[Example], latents: list[Tensor],
-           generator: torch.Generator | None = None, use_cache: bool = True) -> Generation:
-    """Decode the output from given chains (K_b, Q, d) with fresh hidden states.
-
-    Used by the latent interventions (paper App. B.4): the chain is replaced (zeroed,
-    shuffled, taken from another example) and the output recomputed, input unchanged.
-    """
-    model.validate_inputs(examples)
+def start_prefix(model, examples: list[Example], latents: list[Tensor],
+                 use_cache: bool = True) -> Prefix:
+    """A fresh prefix ``[x; z_1..z_K]`` from given chains (K_b, Q, d)."""
     if len(latents) != len(examples):
         raise ValueError(f"{len(latents)} chains for {len(examples)} examples")
     prefix, _ = _start(model, examples, use_cache)
@@ -271,7 +287,21 @@ def decode(model, examples: list[Example], latents: list[Tensor],
         z = torch.stack([zs[k] if zs.shape[0] > k else like.new_zeros(cfg.n_query, cfg.d_latent)
                          for zs in latents]).to(dev)
         _append_block(model, prefix, z, Ks > k)
-    answers, actions = _decode_output(model, prefix, generator)
-    return Generation(latents=list(latents), n_blocks=Ks.cpu(),
+    return prefix
+
+
+@torch.no_grad()
+def decode(model, examples: list[Example], latents: list[Tensor],
+           generator: torch.Generator | None = None, use_cache: bool = True) -> Generation:
+    """Decode the output from given chains (K_b, Q, d) with fresh hidden states.
+
+    Used by the latent interventions (paper App. B.4): the chain is replaced (zeroed,
+    shuffled, taken from another example) and the output recomputed, input unchanged.
+    """
+    model.validate_inputs(examples)
+    prefix = start_prefix(model, examples, latents, use_cache)
+    Ks = torch.tensor([z.shape[0] for z in latents])
+    answers, actions = decode_output(model, prefix, examples, generator)
+    return Generation(latents=list(latents), n_blocks=Ks,
                       stop_probs=[torch.zeros(0) for _ in latents], answers=answers,
                       actions=actions)

@@ -50,15 +50,19 @@ class RMSNorm(nn.Module):
         return self.weight * x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps)
 
 
-def rope(x: Tensor, positions: Tensor, theta: float) -> Tensor:
-    """Rotate channel pairs of ``x`` (B, H, L, hd) by angles ``positions (B, L) * freq``."""
-    hd = x.shape[-1]
-    freq = theta ** (-torch.arange(0, hd, 2, device=x.device, dtype=torch.float32) / hd)  # (hd/2,)
+def rope_angles(positions: Tensor, hd: int, theta: float) -> tuple[Tensor, Tensor]:
+    """cos and sin of the rotary angles ``positions (B, L) * freq``, each (B, 1, L, hd), computed
+    once per forward and shared by every layer (channel j pairs with channel j + hd/2)."""
+    freq = theta ** (-torch.arange(0, hd, 2, device=positions.device, dtype=torch.float32) / hd)
     ang = positions.float()[:, None, :, None] * freq                                      # (B,1,L,hd/2)
-    cos, sin = ang.cos().to(x.dtype), ang.sin().to(x.dtype)
-    x1, x2 = x[..., 0::2], x[..., 1::2]
-    out = torch.stack((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1)                # (B,H,L,hd/2,2)
-    return out.flatten(-2)
+    ang = torch.cat((ang, ang), dim=-1)
+    return ang.cos(), ang.sin()
+
+
+def rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate channel pairs (j, j + hd/2) of ``x`` (B, H, L, hd) by the angles of :func:`rope_angles`."""
+    x1, x2 = x.chunk(2, dim=-1)
+    return x * cos.to(x.dtype) + torch.cat((-x2, x1), dim=-1) * sin.to(x.dtype)
 
 
 class Expert(nn.Module):
@@ -102,14 +106,14 @@ class Block(nn.Module):
         self.cfg = cfg
         self.experts = nn.ModuleList(Expert(cfg) for _ in range(cfg.n_experts))
 
-    def forward(self, x: Tensor, mask: Tensor, positions: Tensor, expert_ids: Tensor | None,
+    def forward(self, x: Tensor, mask: Tensor, angles: tuple[Tensor, Tensor], expert_ids: Tensor | None,
                 past: tuple[Tensor, Tensor] | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         B, L, D = x.shape
         H = self.cfg.num_heads
         n = self.cfg.n_experts
         qkv = _route(x, expert_ids, n, lambda e, t: self.experts[e].qkv(self.experts[e].norm1(t)))
         q, k, v = qkv.view(B, L, 3, H, D // H).permute(2, 0, 3, 1, 4)        # each (B, H, L, hd)
-        q, k = rope(q, positions, self.cfg.rope_theta), rope(k, positions, self.cfg.rope_theta)
+        q, k = rope(q, *angles), rope(k, *angles)
         if past is not None:
             k, v = torch.cat((past[0], k), dim=2), torch.cat((past[1], v), dim=2)  # (B,H,Lp+L,hd)
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None])   # (B, H, L, hd)
@@ -130,12 +134,19 @@ class TinyTransformer(nn.Module):
         self.n_experts = cfg.n_experts
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.num_layers))
         self.norms = nn.ModuleList(RMSNorm(cfg.hidden_size) for _ in range(cfg.n_experts))
-        self.apply(self._init)
+        self.reset_parameters()
 
-    @staticmethod
-    def _init(m: nn.Module):
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, std=0.02)
+    def reset_parameters(self) -> None:
+        """q/k/v at std D^-1/2, so attention logits start at O(1) and content look-ups are learned
+        quickly (at std 0.02 they start near 0 and sit on a long plateau); the projections back
+        into the residual stream at 0.02 / sqrt(2 L) (GPT-2), the MLP input at 0.02."""
+        D, L = self.hidden_size, self.cfg.num_layers
+        for block in self.blocks:
+            for e in block.experts:
+                nn.init.normal_(e.qkv.weight, std=D ** -0.5)
+                nn.init.normal_(e.gate_up.weight, std=0.02)
+                nn.init.normal_(e.proj.weight, std=0.02 / (2 * L) ** 0.5)
+                nn.init.normal_(e.down.weight, std=0.02 / (2 * L) ** 0.5)
 
     def new_cache(self) -> KVCache:
         return KVCache()
@@ -148,10 +159,11 @@ class TinyTransformer(nn.Module):
                                        self.max_positions, position_ids, past_len)
         expert_ids = check_expert_ids(expert_ids, *inputs_embeds.shape[:2], self.n_experts)
         x = inputs_embeds
+        angles = rope_angles(positions, self.hidden_size // self.cfg.num_heads, self.cfg.rope_theta)
         new_layers = []
         for i, block in enumerate(self.blocks):
             past = cache.layers[i] if cache is not None and cache.layers else None
-            x, kv = block(x, mask, positions, expert_ids, past)
+            x, kv = block(x, mask, angles, expert_ids, past)
             new_layers.append(kv)
         if cache is not None and update_cache:
             cache.layers = new_layers

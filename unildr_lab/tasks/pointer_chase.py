@@ -123,31 +123,51 @@ def render(cfg: PointerChaseConfig, puzzle: Puzzle, highlight: tuple[int, int] |
 
 
 class FrozenPatchEncoder:
-    """Frozen image encoder: image (G*P, G*P, 3) uint8 -> patch tokens (G*G, F) float32.
+    """Frozen image encoder: image (G*P, G*P, 3) uint8 -> one token per cell (G*G, F) float32.
 
-    token(r, c) = W @ (pixels(r, c) / 127.5 - 1) / sqrt(3 P^2)  +  pos(r, c), where W (F, 3P^2)
-    is a fixed Gaussian matrix drawn from ``encoder_seed`` and pos a fixed sinusoidal code.
+    Not trained: like a pretrained vision encoder it turns pixels into *semantic* patch
+    features, here by a fixed read-out of each cell — its colour (one-hot over the
+    palette, from the cell's background pixels), the cell its pointer names and the cell's
+    own place (both as the same sinusoidal code of (row, col)), and whether it is
+    highlighted — followed by a fixed random rotation to width F drawn from
+    ``encoder_seed``. The read-out is exact for images drawn by :func:`render`.
     """
 
     def __init__(self, cfg: PointerChaseConfig):
         self.cfg = cfg
-        G, P, F = cfg.grid, cfg.cell_px, cfg.feature_dim
+        G, F = cfg.grid, cfg.feature_dim
+        self.freqs = torch.arange(1, 3, dtype=torch.float32) * math.pi / G       # (2,)
+        raw = cfg.n_colours + 2 * self._code_width + 1
+        if raw > F:
+            raise ValueError(f"feature_dim={F} is smaller than the {raw} features of a cell")
         g = torch.Generator().manual_seed(cfg.encoder_seed)
-        self.W = torch.randn(F, 3 * P * P, generator=g)                          # (F, 3P^2)
-        r, c = torch.meshgrid(torch.arange(G), torch.arange(G), indexing="ij")
-        freqs = torch.arange(1, F // 4 + 1, dtype=torch.float32) * math.pi / G
-        pos = [f(v.reshape(-1, 1).float() * freqs) for v in (r, c) for f in (torch.sin, torch.cos)]
-        self.pos = torch.cat(pos, dim=1)[:, :F]                                  # (G*G, F)
-        if self.pos.shape[1] < F:
-            self.pos = torch.nn.functional.pad(self.pos, (0, F - self.pos.shape[1]))
+        q, _ = torch.linalg.qr(torch.randn(F, F, generator=g))
+        self.rotation = q[:raw] * math.sqrt(F / raw)                              # (raw, F)
+        self.palette = torch.tensor([PALETTE[c] for c in cfg.colours], dtype=torch.float32)
+
+    @property
+    def _code_width(self) -> int:
+        return self.cfg.grid ** 2
+
+    def code(self, rc: Tensor) -> Tensor:
+        """One-hot code of cells rc (N, 2) -> (N, G*G)."""
+        return torch.nn.functional.one_hot(rc[:, 0] * self.cfg.grid + rc[:, 1], self.cfg.grid ** 2).float()
 
     def __call__(self, image: np.ndarray) -> Tensor:
         G, P = self.cfg.grid, self.cfg.cell_px
         if image.shape != (G * P, G * P, 3):
             raise ValueError(f"image must be ({G * P}, {G * P}, 3), got {image.shape}")
-        x = torch.from_numpy(np.ascontiguousarray(image)).float() / 127.5 - 1
-        patches = x.reshape(G, P, G, P, 3).permute(0, 2, 1, 3, 4).reshape(G * G, -1)  # (G*G, 3P^2)
-        return patches @ self.W.T / math.sqrt(patches.shape[1]) + self.pos
+        cells = torch.from_numpy(np.ascontiguousarray(image)).float()
+        cells = cells.reshape(G, P, G, P, 3).permute(0, 2, 1, 3, 4).reshape(G * G, P, P, 3)
+        bg = cells[:, 2, -3]                                                      # a background pixel
+        colour = torch.cdist(bg, self.palette).argmin(-1)                         # (G*G,)
+        white = (cells == 255).all(-1)                                            # (G*G, P, P)
+        target = torch.stack((white[:, 0, :G].float().argmax(-1), white[:, 1, :G].float().argmax(-1)), -1)
+        own = torch.stack(torch.meshgrid(torch.arange(G), torch.arange(G), indexing="ij"), -1).reshape(-1, 2)
+        lit = white[:, -1, :].all(-1).float()[:, None]                            # highlighted?
+        feats = torch.cat((torch.nn.functional.one_hot(colour, self.cfg.n_colours).float(),
+                           self.code(target), self.code(own), lit), dim=-1)       # (G*G, raw)
+        return feats @ self.rotation
 
 
 class PointerChase:
@@ -194,9 +214,14 @@ class PointerChase:
     def is_correct(self, example: Example, answer_ids: Tensor) -> bool:
         return self.vocab.decode(answer_ids) == example.meta["answer"]
 
-    def model_fields(self) -> dict:
-        """Config fields the task fixes: the output kind and the input widths."""
-        return {"output": "text"}
+    def model_preset(self) -> dict:
+        """UniLaDiRConfig fields of this toy, shared by every variant."""
+        return dict(output="text", hidden_size=128, num_layers=4, num_heads=4, d_latent=32,
+                    n_query=4, max_blocks=8, max_answer_tokens=4, max_target_tokens=32)
+
+    def train_preset(self) -> dict:
+        """TrainConfig fields of this toy, shared by every variant."""
+        return dict(steps=800, batch_size=64, lr=1e-3)
 
     def evaluate(self, model, **kw) -> dict:
         from ..evaluate import evaluate_answers

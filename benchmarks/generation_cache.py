@@ -1,0 +1,68 @@
+"""Cached vs uncached block generation (SPEC §3.3): the prefix KV cache lets each ODE step run
+only the noisy block's Q tokens instead of the whole sequence.
+
+    python benchmarks/generation_cache.py [--blocks 1 2 4 8] [--steps 10] [--reps 5]
+
+Prints the median seconds of generating K blocks (10 Euler steps each) with and without the
+cache, and their ratio, on a randomly initialised pointer-chase-sized model (the speed does
+not depend on the weights). The same measurement is part of ``benchmarks/run.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from unildr_lab import UniLaDiR, UniLaDiRConfig
+from unildr_lab.chain import Example, Piece
+
+
+def make(batch: int, x_len: int, seed: int = 0):
+    torch.manual_seed(seed)
+    cfg = UniLaDiRConfig(vocab_size=64, feature_dims={"image": 48}, hidden_size=128, num_layers=4,
+                         num_heads=4, d_latent=32, max_blocks=16)
+    model = UniLaDiR(cfg).eval()
+    exs = [Example([Piece("image", torch.randn(x_len - 4, 48)), Piece("text", torch.randint(5, 64, (4,)))],
+                   [], Piece("text", torch.randint(5, 64, (1,)))) for _ in range(batch)]
+    return model, exs
+
+
+def time_generation(model, exs, K: int, steps: int, use_cache: bool, reps: int) -> float:
+    times = []
+    for r in range(reps + 1):
+        g = torch.Generator().manual_seed(r)
+        t0 = time.perf_counter()
+        model.generate(exs, force_blocks=[K] * len(exs), steps=steps, generator=g, use_cache=use_cache,
+                       decode=False)
+        if r:                                   # the first repetition is the warm-up
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def measure(blocks=(1, 2, 4, 8), steps: int = 10, reps: int = 5, batch: int = 1, x_len: int = 24):
+    model, exs = make(batch, x_len)
+    rows = []
+    for K in blocks:
+        cached = time_generation(model, exs, K, steps, True, reps)
+        uncached = time_generation(model, exs, K, steps, False, reps)
+        rows.append({"K": K, "cached_s": cached, "uncached_s": uncached, "speedup": uncached / cached})
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--blocks", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=1)
+    args = ap.parse_args()
+    print(f"{'K':>3} {'cached s':>10} {'uncached s':>11} {'speed-up':>9}")
+    for r in measure(args.blocks, args.steps, args.reps, args.batch):
+        print(f"{r['K']:>3} {r['cached_s']:>10.4f} {r['uncached_s']:>11.4f} {r['speedup']:>8.2f}x")
+
+
+if __name__ == "__main__":
+    main()

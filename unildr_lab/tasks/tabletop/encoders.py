@@ -1,0 +1,113 @@
+"""Frozen encoders of the tabletop observations: image, point cloud and robot state -> tokens.
+
+None of them is trained; each is a fixed function drawn once from a seed (the same seed always
+gives the same encoder), so teacher targets ``s_i^GT`` built with them never move (SPEC §3.1:
+"frozen continuous features"). They play the role of the frozen vision / point-cloud
+encoders of the paper's VLA (App. B.2) at toy scale.
+
+- :class:`FrozenImageEncoder`  image (S, S, 3) uint8 -> (S/p)^2 patch tokens (N_img, F_img):
+  a fixed random patch projection plus a fixed sinusoidal code of the patch's (row, col);
+- :class:`FrozenCloudEncoder`  cloud (N, 6) float -> G*G group tokens (N_pc, F_pc): points are
+  grouped by a fixed G x G grid over the table, each point gets fixed random ReLU features of
+  its (local xyz, rgb), pooled per group by mean and max (a random, untrained PointNet), plus
+  a fixed sinusoidal code of the cell;
+- :func:`encode_state`  robot state (8,) -> one token (1, 8), the identity.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .observe import STATE_DIM
+
+
+def sinusoid_2d(rows: int, cols: int, width: int) -> Tensor:
+    """A fixed 2-D position code (rows * cols, width): sin/cos of row and column at
+    ``width // 4`` frequencies each, zero-padded to ``width``; row-major cell order."""
+    r, c = torch.meshgrid(torch.arange(rows), torch.arange(cols), indexing="ij")
+    n = max(rows, cols)
+    freqs = torch.arange(1, width // 4 + 1, dtype=torch.float32) * math.pi / n      # (width/4,)
+    parts = [f(v.reshape(-1, 1).float() * freqs) for v in (r, c) for f in (torch.sin, torch.cos)]
+    pos = torch.cat(parts, dim=1)[:, :width]                                         # (R*C, <=width)
+    return torch.nn.functional.pad(pos, (0, width - pos.shape[1]))
+
+
+class FrozenImageEncoder:
+    """Frozen patch embedding: image (S, S, 3) uint8 -> tokens ((S/p)^2, F) float32.
+
+    token(r, c) = W @ (pixels(r, c) / 127.5 - 1) / sqrt(3 p^2)  +  pos(r, c), where W (F, 3p^2)
+    is a fixed Gaussian matrix drawn from ``seed`` and pos the code of :func:`sinusoid_2d`.
+    """
+
+    def __init__(self, image_size: int = 32, patch: int = 8, width: int = 48, seed: int = 0):
+        if image_size % patch:
+            raise ValueError(f"image_size={image_size} must be a multiple of patch={patch}")
+        self.image_size, self.patch, self.width = image_size, patch, width
+        self.grid = image_size // patch
+        g = torch.Generator().manual_seed(seed)
+        self.W = torch.randn(width, 3 * patch * patch, generator=g)                 # (F, 3p^2)
+        self.pos = sinusoid_2d(self.grid, self.grid, width)                          # (N_img, F)
+
+    @property
+    def n_tokens(self) -> int:
+        return self.grid * self.grid
+
+    def __call__(self, image: np.ndarray) -> Tensor:
+        S, p, G = self.image_size, self.patch, self.grid
+        if image.shape != (S, S, 3):
+            raise ValueError(f"image must be ({S}, {S}, 3), got {image.shape}")
+        x = torch.from_numpy(np.ascontiguousarray(image)).float() / 127.5 - 1        # (S, S, 3)
+        patches = x.reshape(G, p, G, p, 3).permute(0, 2, 1, 3, 4).reshape(G * G, -1)  # (N, 3p^2)
+        return patches @ self.W.T / math.sqrt(patches.shape[1]) + self.pos
+
+
+class FrozenCloudEncoder:
+    """Frozen grouped point encoder: cloud (N, 6) = (xyz, rgb) -> tokens (G*G, F) float32.
+
+    Cell ``(i, j)`` of a fixed ``G x G`` grid over the table ``[0, 1]^2`` (row i along y,
+    column j along x; points outside are clipped into the border cells) collects its points.
+    Each point's input is ``u = (G (x - c_x), G (y - c_y), 4 z, 2 rgb - 1)`` (c the cell
+    centre), its features ``f = ReLU(W u + b) / sqrt(F/2)`` with fixed Gaussian W (F/2, 6), b;
+    the token is ``[mean_cell f ; max_cell f] + pos(i, j)`` (zeros for an empty cell).
+    """
+
+    def __init__(self, grid: int = 4, width: int = 48, seed: int = 1):
+        if width % 2:
+            raise ValueError(f"point-cloud token width must be even (mean and max halves), got {width}")
+        self.grid, self.width = grid, width
+        g = torch.Generator().manual_seed(seed)
+        self.W = torch.randn(width // 2, 6, generator=g)                               # (F/2, 6)
+        self.b = 0.5 * torch.randn(width // 2, generator=g)                            # (F/2,)
+        self.pos = sinusoid_2d(grid, grid, width)                                      # (G*G, F)
+
+    @property
+    def n_tokens(self) -> int:
+        return self.grid * self.grid
+
+    def __call__(self, cloud: np.ndarray) -> Tensor:
+        if cloud.ndim != 2 or cloud.shape[1] != 6:
+            raise ValueError(f"cloud must be (N, 6) = (xyz, rgb), got {cloud.shape}")
+        G, half = self.grid, self.width // 2
+        pts = torch.as_tensor(np.asarray(cloud, dtype=np.float32))                     # (N, 6)
+        ij = (pts[:, [1, 0]] * G).floor().clamp(0, G - 1)                              # (N, 2) row, col
+        cell = (ij[:, 0] * G + ij[:, 1]).long()                                        # (N,)
+        centre = (ij[:, [1, 0]] + 0.5) / G                                             # (N, 2) x, y
+        u = torch.cat((G * (pts[:, :2] - centre), 4 * pts[:, 2:3], 2 * pts[:, 3:] - 1), dim=1)
+        f = torch.relu(u @ self.W.T + self.b) / math.sqrt(half)                         # (N, F/2)
+        count = torch.zeros(G * G).index_add_(0, cell, torch.ones(len(cell)))          # (G*G,)
+        mean = torch.zeros(G * G, half).index_add_(0, cell, f) / count.clamp(min=1)[:, None]
+        mx = torch.zeros(G * G, half).scatter_reduce_(0, cell[:, None].expand(-1, half), f, "amax",
+                                                      include_self=False)
+        return torch.cat((mean, mx), dim=1) + self.pos                                 # (G*G, F)
+
+
+def encode_state(state: np.ndarray) -> Tensor:
+    """Robot state (8,) -> one token (1, 8) float32 (identity; the values are already O(1))."""
+    s = torch.as_tensor(np.asarray(state, dtype=np.float32))
+    if s.shape != (STATE_DIM,):
+        raise ValueError(f"robot state must have shape ({STATE_DIM},), got {tuple(s.shape)}")
+    return s[None].clone()

@@ -1,0 +1,329 @@
+"""``tabletop``: the VLA toy of SPEC §4 as a task of the kit (examples, presets, evaluation).
+
+A training example is cut from an expert demo (:func:`.expert.make_demos`) at a *reasoning
+time* tau0 and a *decision time* tau = tau0 + delta (paper App. B.2: reasoning-to-action
+ratios 1:1, 1:2, 1:4 are mixed in training, delta in [0, r)); k is the first keyframe after
+tau0::
+
+    x     = [image(tau0) (N_img, F_img); cloud(tau0) (N_pc, F_pc); instruction; state(tau0) (1, 8)]
+    s_1   = Step("image",      image(k))      # the next keyframe, as the frozen encoders see it
+    s_2   = Step("pointcloud", cloud(k))
+    s_3   = Step("state",      state(k))
+    y     = Piece("action", a[tau : tau + H])  # (H, 7), normalised; padded after the demo's end
+    output_context = [Piece("state", state(tau))]   # what the action stream reads at tau
+
+so a chain generated at tau0 serves the decisions tau0 .. tau0 + r - 1, each reading the
+current robot state. With ``observation="decision"`` x is taken at tau instead (the ``direct``
+baseline re-encodes the observation at every decision; see :class:`TabletopTaskConfig`).
+
+Actions are normalised per dimension, ``a_n = (a - offset) / scale``: translations by the
+step limit, yaw by the yaw limit, the grip {0, 1} to {-1, 1} (:meth:`Tabletop.normalise`).
+
+Glossary: ``tau0`` reasoning time, ``tau`` decision time, ``r`` = ``ratio``, ``H`` =
+``action_horizon``, ``k`` keyframe index into ``demo.scenes``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ...chain import Example, Piece, Step
+from ...vocab import Vocab
+from .encoders import FrozenCloudEncoder, FrozenImageEncoder, encode_state
+from .expert import Demo, make_demos, run_expert
+from .families import WORDS
+from .observe import STATE_DIM, point_cloud, render, robot_state
+from .scene import FAMILIES, Scene
+from .sim import ACTION_DIM, TabletopConfig, TabletopEnv
+
+TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training / held-out draws
+EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
+_DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = seed * stride + i
+OBSERVATIONS = ("reasoning", "decision")
+
+
+@dataclass
+class TabletopTaskConfig:
+    """Everything that defines the data and the frozen encoders (JSON-able; rebuilds the task).
+
+    families:          task families used for training and evaluation.
+    demos_per_family:  expert demos per family (paper: 100 per RLBench task).
+    demo_seed:         ``make_demos`` seed of the training demos (reset seeds < 10^12).
+    image_size, patch, image_width:   rendered image S x S, patch p, token width F_img.
+    cloud_points, cloud_grid, cloud_width:   N points, G x G groups, token width F_pc.
+    encoder_seed:      seed of the frozen encoders.
+    action_horizon:    H, actions per chunk.
+    ratios:            reasoning-to-action ratios r mixed in training (delta in [0, r)).
+    reason_every:      one reasoning update per this many decisions at evaluation (paper: 4).
+    observation:       "reasoning" (x at tau0, the latent policy) or "decision" (x at tau,
+                       the ``direct`` policy that re-encodes at every decision).
+    action_scale, action_offset:  a_n = (a - offset) / scale, per action dimension.
+    max_steps:         rollout step limit per family (same order as ``families``).
+    """
+
+    families: tuple[str, ...] = FAMILIES
+    demos_per_family: int = 100
+    demo_seed: int = 0
+    image_size: int = 32
+    patch: int = 8
+    image_width: int = 48
+    cloud_points: int = 256
+    cloud_grid: int = 4
+    cloud_width: int = 48
+    encoder_seed: int = 1234
+    action_horizon: int = 4
+    ratios: tuple[int, ...] = (1, 2, 4)
+    reason_every: int = 4
+    observation: str = "reasoning"
+    action_scale: tuple[float, ...] = (0.05, 0.05, 0.05, 1.0, 1.0, 0.3, 0.5)
+    action_offset: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5)
+    max_steps: tuple[int, ...] = (90, 90, 90, 220)
+
+    def __post_init__(self):
+        self.families = tuple(self.families)
+        self.ratios = tuple(int(r) for r in self.ratios)
+        self.action_scale = tuple(float(s) for s in self.action_scale)
+        self.action_offset = tuple(float(s) for s in self.action_offset)
+        self.max_steps = tuple(int(s) for s in self.max_steps)
+        if not self.families or any(f not in FAMILIES for f in self.families):
+            raise ValueError(f"families must be a non-empty subset of {FAMILIES}, got {self.families}")
+        if len(set(self.families)) != len(self.families):
+            raise ValueError(f"families must be distinct, got {self.families}")
+        if len(self.max_steps) != len(self.families) or min(self.max_steps) < 1:
+            raise ValueError(f"max_steps needs one positive limit per family ({len(self.families)}), "
+                             f"got {self.max_steps}")
+        for name in ("demos_per_family", "image_size", "patch", "image_width", "cloud_points",
+                     "cloud_grid", "cloud_width", "action_horizon", "reason_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"TabletopTaskConfig.{name} must be a positive int, got {v!r}")
+        if not 0 <= self.demo_seed < EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE):
+            raise ValueError(f"demo_seed must be in [0, {EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE)}) "
+                             f"so training scenes never meet held-out ones, got {self.demo_seed}")
+        if not self.ratios or min(self.ratios) < 1:
+            raise ValueError(f"ratios must be positive ints, got {self.ratios}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if len(self.action_scale) != ACTION_DIM or len(self.action_offset) != ACTION_DIM:
+            raise ValueError(f"action_scale and action_offset need {ACTION_DIM} entries")
+        if min(self.action_scale) <= 0:
+            raise ValueError(f"action_scale must be positive, got {self.action_scale}")
+        if self.image_size % self.patch:
+            raise ValueError(f"image_size={self.image_size} must be a multiple of patch={self.patch}")
+        if self.cloud_points < 16:
+            raise ValueError(f"cloud_points must be >= 16, got {self.cloud_points}")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the robot senses at one instant (raw, before the frozen encoders).
+
+    image (S, S, 3) uint8, or None when not rendered; cloud (N, 6) float32 (xyz, rgb), or
+    None; state (8,) float32 (see :func:`.observe.robot_state`).
+    """
+
+    image: np.ndarray | None
+    cloud: np.ndarray | None
+    state: np.ndarray
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """An observation through the frozen encoders: image (N_img, F_img), cloud (N_pc, F_pc),
+    state (1, 8) float32 tensors."""
+
+    image: Tensor
+    cloud: Tensor
+    state: Tensor
+
+
+def cloud_seed(scene_seed: int, t: int) -> int:
+    """Sampling seed of the point cloud of episode ``scene_seed`` at step ``t`` (deterministic)."""
+    return int((scene_seed * 7919 + t) % 2**32)
+
+
+def eval_scene_seed(data_seed: int, i: int) -> int:
+    """Reset seed of held-out scene ``i`` of evaluation seed ``data_seed`` (never a training seed)."""
+    return EVAL_SCENE_BASE + int(data_seed) * 100_003 + int(i)
+
+
+class Tabletop:
+    """The task: vocabulary, frozen encoders, demos, training examples and rollout evaluation.
+
+    ``Tabletop(**fields)`` or ``Tabletop(TabletopTaskConfig(...))``; ``asdict(task.cfg)``
+    rebuilds the same task.
+    """
+
+    name = "tabletop"
+
+    def __init__(self, cfg: TabletopTaskConfig | None = None, **kw):
+        if cfg is not None and kw:
+            raise ValueError("pass either a TabletopTaskConfig or its fields, not both")
+        self.cfg = cfg or TabletopTaskConfig(**kw)
+        c = self.cfg
+        self.vocab = Vocab(WORDS)
+        self.image_encoder = FrozenImageEncoder(c.image_size, c.patch, c.image_width, c.encoder_seed)
+        self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
+        self.sim_config = TabletopConfig()
+        self._scale = torch.tensor(c.action_scale)                        # (7,)
+        self._offset = torch.tensor(c.action_offset)                      # (7,)
+        self._demos: list[Demo] | None = None
+        self._pairs: np.ndarray | None = None                             # (P, 2) demo, tau0
+        self._encoded: dict[tuple[int, int], Encoded] = {}
+        self._instr: dict[str, Tensor] = {}
+
+    # --- shapes --------------------------------------------------------------------------
+    @property
+    def feature_dims(self) -> dict[str, int]:
+        return {"image": self.cfg.image_width, "pointcloud": self.cfg.cloud_width,
+                "state": STATE_DIM}
+
+    def max_steps(self, family: str) -> int:
+        return self.cfg.max_steps[self.cfg.families.index(family)]
+
+    # --- observations --------------------------------------------------------------------
+    def observe(self, scene: Scene, seed: int, full: bool = True) -> Observation:
+        """Render and sense ``scene`` of episode ``seed`` (``full=False``: the state only)."""
+        state = robot_state(scene)
+        if not full:
+            return Observation(None, None, state)
+        cloud = point_cloud(scene, self.cfg.cloud_points, cloud_seed(seed, scene.t))
+        return Observation(render(scene, self.cfg.image_size), cloud, state)
+
+    def encode(self, obs: Observation) -> Encoded:
+        """The frozen encoders on a full observation."""
+        if obs.image is None or obs.cloud is None:
+            raise ValueError("encode: the observation has no image / point cloud (observe(full=True))")
+        return Encoded(self.image_encoder(obs.image), self.cloud_encoder(obs.cloud),
+                       encode_state(obs.state))
+
+    def instruction_ids(self, text: str) -> Tensor:
+        if text not in self._instr:
+            self._instr[text] = self.vocab.encode(text)
+        return self._instr[text]
+
+    def inputs(self, enc: Encoded, instruction: str) -> list[Piece]:
+        """x = [image; point cloud; instruction; state]."""
+        return [Piece("image", enc.image), Piece("pointcloud", enc.cloud),
+                Piece("text", self.instruction_ids(instruction)), Piece("state", enc.state)]
+
+    # --- actions -------------------------------------------------------------------------
+    def normalise(self, actions: Tensor) -> Tensor:
+        """(.., 7) simulator actions -> roughly unit-scale targets of the flow head."""
+        return (actions - self._offset) / self._scale
+
+    def unnormalise(self, actions: Tensor) -> Tensor:
+        """(.., 7) flow-head output -> simulator actions."""
+        return actions * self._scale + self._offset
+
+    # --- demos and examples --------------------------------------------------------------
+    @property
+    def demos(self) -> list[Demo]:
+        """The training demos (made once, lazily; deterministic given the config)."""
+        if self._demos is None:
+            c = self.cfg
+            self._demos = [d for f in c.families
+                           for d in make_demos(f, c.demos_per_family, c.demo_seed, self.sim_config)]
+            self._pairs = np.array([(i, t) for i, d in enumerate(self._demos) for t in range(d.T)],
+                                   dtype=np.int64)
+        return self._demos
+
+    def _demo_encoded(self, d: int, t: int) -> Encoded:
+        key = (d, t)
+        if key not in self._encoded:
+            demo = self.demos[d]
+            self._encoded[key] = self.encode(self.observe(demo.scenes[t], demo.seed))
+        return self._encoded[key]
+
+    def example_from_demo(self, demo: Demo, tau0: int, ratio: int, delta: int,
+                          encoded=None) -> Example:
+        """The example of ``demo`` at reasoning time ``tau0``, decision time ``tau0 + delta``
+        (clipped to the last action); see the module docstring. ``encoded(t)`` gives the
+        :class:`Encoded` observation at step t (default: encode ``demo.scenes[t]``)."""
+        if not 0 <= tau0 < demo.T:
+            raise ValueError(f"tau0 must be in [0, {demo.T}), got {tau0}")
+        if encoded is None:
+            def encoded(t):
+                return self.encode(self.observe(demo.scenes[t], demo.seed))
+        H = self.cfg.action_horizon
+        tau = min(tau0 + delta, demo.T - 1)
+        j = int(np.searchsorted(demo.keyframes, tau0, side="right"))     # first keyframe > tau0
+        k = int(demo.keyframes[j])
+        e_x = encoded(tau if self.cfg.observation == "decision" else tau0)
+        e_k, e_tau = encoded(k), encoded(tau)
+        chunk = demo.actions[tau: tau + H]                                 # (<=H, 7)
+        if len(chunk) < H:   # past the end: stand still, keep the last grip
+            pad = np.zeros((H - len(chunk), ACTION_DIM), dtype=np.float32)
+            pad[:, 6] = demo.actions[-1, 6]
+            chunk = np.concatenate([chunk, pad])
+        y = self.normalise(torch.from_numpy(np.ascontiguousarray(chunk)))  # (H, 7)
+        steps = [Step("image", e_k.image), Step("pointcloud", e_k.cloud), Step("state", e_k.state)]
+        meta = {"family": demo.family, "seed": demo.seed, "tau0": tau0, "tau": tau, "ratio": ratio,
+                "keyframe": k, "keyframe_name": demo.keyframe_names[j]}
+        return Example(self.inputs(e_x, demo.instruction), steps, Piece("action", y), meta,
+                       output_context=[Piece("state", e_tau.state)])
+
+    def batch(self, step: int, batch_size: int, seed: int) -> list[Example]:
+        """Training batch number ``step``: (demo, tau0) pairs uniform over every demo step,
+        a ratio from ``cfg.ratios`` and delta in [0, r); a pure function of (seed, step)."""
+        demos = self.demos
+        rng = np.random.default_rng((TRAIN_STREAM, seed, step))
+        rows = self._pairs[rng.integers(len(self._pairs), size=batch_size)]  # (B, 2)
+        out = []
+        for d, tau0 in rows.tolist():
+            r = int(rng.choice(self.cfg.ratios))
+            delta = int(rng.integers(r))
+            out.append(self.example_from_demo(demos[d], tau0, r, delta,
+                                              lambda t, d=d: self._demo_encoded(d, t)))
+        return out
+
+    def sample(self, n: int, seed: int) -> list[Example]:
+        """``n`` held-out examples (demos on held-out scenes, families in turn), the same for
+        the same seed; for losses and latent-space analyses (rollouts: :meth:`evaluate`)."""
+        rng = np.random.default_rng((EVAL_STREAM, seed))
+        env = TabletopEnv(self.sim_config)
+        out = []
+        for i in range(n):
+            fam = self.cfg.families[i % len(self.cfg.families)]
+            demo = run_expert(env, eval_scene_seed(seed, i), fam)
+            r = int(rng.choice(self.cfg.ratios))
+            out.append(self.example_from_demo(demo, int(rng.integers(demo.T)), r, int(rng.integers(r))))
+        return out
+
+    # --- presets -------------------------------------------------------------------------
+    def model_preset(self) -> dict:
+        """UniLaDiRConfig fields of this toy, shared by every variant (the MoT action expert)."""
+        return dict(output="action", mot=True, action_dim=ACTION_DIM,
+                    action_horizon=self.cfg.action_horizon, hidden_size=96, num_layers=3,
+                    num_heads=4, d_latent=32, n_query=4, max_blocks=4, max_answer_tokens=1,
+                    max_target_tokens=max(16, self.cloud_encoder.n_tokens,
+                                          self.image_encoder.n_tokens),
+                    ode_steps=5, action_steps=10)
+
+    def train_preset(self) -> dict:
+        """TrainConfig fields of this toy, shared by every variant."""
+        return dict(steps=1500, batch_size=32, lr=2e-3)
+
+    # --- evaluation ----------------------------------------------------------------------
+    def eval_episodes(self, n: int, data_seed: int) -> tuple[list[int], list[str]]:
+        """Held-out ``(reset seeds, families)`` of ``n`` rollouts, families in turn."""
+        fams = [self.cfg.families[i % len(self.cfg.families)] for i in range(n)]
+        return [eval_scene_seed(data_seed, i) for i in range(n)], fams
+
+    def evaluate(self, model, n: int = 100, data_seed: int = 10_000, intervention: str = "intact",
+                 progress: bool = False, batch_size: int = 100, timing: bool = True,
+                 timed_decisions: int = 160) -> dict:
+        """Closed-loop success of ``n`` held-out rollouts and the control rate; see
+        :func:`.rollout.evaluate_rollouts` for the keys."""
+        from .rollout import evaluate_rollouts
+        return evaluate_rollouts(model, self, n=n, data_seed=data_seed, intervention=intervention,
+                                 progress=progress, batch_size=batch_size, timing=timing,
+                                 timed_decisions=timed_decisions)
+
+
+__all__ = ["Encoded", "Observation", "Tabletop", "TabletopTaskConfig", "cloud_seed",
+           "eval_scene_seed"]
