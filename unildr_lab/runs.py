@@ -16,6 +16,7 @@ from .tasks import get_task
 from .train import TrainConfig, Trainer
 from .variants import get_variant
 
+
 def model_config(task, variant: str, backbone: str = "tiny", **overrides) -> UniLaDiRConfig:
     """The config of ``variant`` on ``task``: the task's preset (shared by all its variants),
     its vocabulary and feature widths, then the variant's fields, then ``overrides``."""

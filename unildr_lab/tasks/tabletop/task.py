@@ -33,7 +33,7 @@ from torch import Tensor
 
 from ...chain import Example, Piece, Step
 from ...vocab import Vocab
-from .encoders import FrozenCloudEncoder, FrozenImageEncoder, encode_state
+from .encoders import FrozenCloudEncoder, FrozenImageEncoder, PaletteCloudEncoder, encode_state
 from .expert import Demo, make_demos, run_expert
 from .families import WORDS
 from .observe import STATE_DIM, point_cloud, render, robot_state
@@ -44,6 +44,7 @@ TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training 
 EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
 _DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = seed * stride + i
 OBSERVATIONS = ("reasoning", "decision")
+CLOUD_ENCODERS = ("palette", "random")
 
 
 @dataclass
@@ -73,6 +74,7 @@ class TabletopTaskConfig:
     image_width: int = 48
     cloud_points: int = 256
     cloud_grid: int = 4
+    cloud_encoder: str = "palette"
     cloud_width: int = 48
     encoder_seed: int = 1234
     action_horizon: int = 4
@@ -106,6 +108,8 @@ class TabletopTaskConfig:
                              f"so training scenes never meet held-out ones, got {self.demo_seed}")
         if not self.ratios or min(self.ratios) < 1:
             raise ValueError(f"ratios must be positive ints, got {self.ratios}")
+        if self.cloud_encoder not in CLOUD_ENCODERS:
+            raise ValueError(f"cloud_encoder must be one of {CLOUD_ENCODERS}, got {self.cloud_encoder!r}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
         if len(self.action_scale) != ACTION_DIM or len(self.action_offset) != ACTION_DIM:
@@ -167,7 +171,10 @@ class Tabletop:
         c = self.cfg
         self.vocab = Vocab(WORDS)
         self.image_encoder = FrozenImageEncoder(c.image_size, c.patch, c.image_width, c.encoder_seed)
-        self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
+        if c.cloud_encoder == "palette":
+            self.cloud_encoder = PaletteCloudEncoder(c.cloud_grid)
+        else:
+            self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
         self.sim_config = TabletopConfig()
         self._scale = torch.tensor(c.action_scale)                        # (7,)
         self._offset = torch.tensor(c.action_offset)                      # (7,)
@@ -179,7 +186,7 @@ class Tabletop:
     # --- shapes --------------------------------------------------------------------------
     @property
     def feature_dims(self) -> dict[str, int]:
-        return {"image": self.cfg.image_width, "pointcloud": self.cfg.cloud_width,
+        return {"image": self.cfg.image_width, "pointcloud": self.cloud_encoder.width,
                 "state": STATE_DIM}
 
     def max_steps(self, family: str) -> int:
