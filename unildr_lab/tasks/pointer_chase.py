@@ -198,7 +198,8 @@ class PointerChase:
         r, c = puzzle.path()[-1]
         answer = cfg.colours[puzzle.colours[r, c]]
         return Example(x, steps, Piece("text", v.encode(answer)),
-                       meta={"hops": puzzle.hops, "answer": answer, "start": puzzle.start})
+                       meta={"hops": puzzle.hops, "answer": answer, "start": puzzle.start,
+                             "puzzle": puzzle})
 
     def sample(self, n: int, seed: int, hops: int | None = None) -> list[Example]:
         """``n`` held-out examples, the same for the same seed (a stream disjoint from training)."""
