@@ -106,15 +106,16 @@ class FrozenCloudEncoder:
 
 
 class PaletteCloudEncoder:
-    """Frozen *semantic* grouped point encoder: cloud (N, 6) -> tokens (G*G, 5C + P) float32.
+    """Frozen *semantic* grouped point encoder: cloud (N, 6) -> tokens (G*G, 5C + 2) float32.
 
     The stand-in for a pretrained point-cloud encoder whose features already separate
     materials: every point gets soft memberships ``m_k = softmax_k(-|rgb - c_k|^2 / T)`` to C
     fixed reference colours (the block/pad palette, the table, the dark gripper). Per cell of
     the same fixed ``G x G`` grid as :class:`FrozenCloudEncoder` and per reference colour k the
-    token holds ``[mass_k, mean_k(G (x - c_x)), mean_k(G (y - c_y)), mean_k(4 z), max_k(4 z)]``
-    (membership-weighted; mass = sum of memberships / 16), then P = 8 dims of a fixed
-    sinusoidal code of the cell. No learned or data-dependent part.
+    token holds ``[mass_k, mean_k(x), mean_k(y), mean_k(z), max_k(z)]`` (membership-weighted,
+    table units; mass = sum of memberships / 16; zeros where a colour is absent), then the
+    cell centre ``(c_x, c_y)``. Positions are absolute, so "where is the red block" is a
+    linear read-out of the token that holds red mass. No learned or data-dependent part.
     """
 
     def __init__(self, grid: int = 4, temperature: float = 0.01):
@@ -123,8 +124,9 @@ class PaletteCloudEncoder:
 
         self.grid, self.temperature = grid, temperature
         self.refs = torch.tensor(np.concatenate([PALETTE, TABLE_RGB[None], GRIPPER_RGB[None]]))  # (C, 3)
-        self.pos = sinusoid_2d(grid, grid, 8)                                          # (G*G, 8)
-        self.width = 5 * len(self.refs) + 8
+        r, c = torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij")
+        self.centres = (torch.stack((c, r), dim=-1).reshape(-1, 2).float() + 0.5) / grid  # (G*G, 2)
+        self.width = 5 * len(self.refs) + 2
 
     @property
     def n_tokens(self) -> int:
@@ -137,15 +139,15 @@ class PaletteCloudEncoder:
         pts = torch.as_tensor(np.asarray(cloud, dtype=np.float32))                     # (N, 6)
         ij = (pts[:, [1, 0]] * G).floor().clamp(0, G - 1)                              # (N, 2)
         cell = (ij[:, 0] * G + ij[:, 1]).long()                                        # (N,)
-        local = torch.cat((G * (pts[:, :2] - (ij[:, [1, 0]] + 0.5) / G), 4 * pts[:, 2:3]), dim=1)
+        xyz = pts[:, :3]                                                               # (N, 3)
         m = torch.softmax(-torch.cdist(pts[:, 3:], self.refs).pow(2) / self.temperature, dim=1)  # (N, C)
         mass = torch.zeros(G * G, C).index_add_(0, cell, m)                            # (G*G, C)
-        moments = torch.zeros(G * G, C, 3).index_add_(0, cell, m[:, :, None] * local[:, None, :])
+        moments = torch.zeros(G * G, C, 3).index_add_(0, cell, m[:, :, None] * xyz[:, None, :])
         mean = moments / mass.clamp(min=1e-3)[:, :, None]                              # (G*G, C, 3)
-        top = (m * local[:, 2:3]).new_zeros(G * G, C).scatter_reduce_(
-            0, cell[:, None].expand(-1, C), m * local[:, 2:3], "amax", include_self=False)
+        top = m.new_zeros(G * G, C).scatter_reduce_(
+            0, cell[:, None].expand(-1, C), m * xyz[:, 2:3], "amax", include_self=False)  # (G*G, C)
         feats = torch.cat((mass[:, :, None] / 16, mean, top[:, :, None]), dim=2)       # (G*G, C, 5)
-        return torch.cat((feats.reshape(G * G, 5 * C), self.pos), dim=1)
+        return torch.cat((feats.reshape(G * G, 5 * C), self.centres), dim=1)
 
 
 def encode_state(state: np.ndarray) -> Tensor:

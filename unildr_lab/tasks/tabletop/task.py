@@ -309,7 +309,7 @@ class Tabletop:
                     num_heads=4, d_latent=32, n_query=4, max_blocks=4, max_answer_tokens=1,
                     max_target_tokens=max(16, self.cloud_encoder.n_tokens,
                                           self.image_encoder.n_tokens),
-                    ode_steps=5, action_steps=10)
+                    ode_steps=3, action_steps=10)
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant."""

@@ -1,0 +1,151 @@
+"""Data-parallel training (unildr_lab.distributed): 2 CPU processes (gloo, 127.0.0.1) on a global
+batch give the loss and parameters of 1 process on the same batch; only rank 0 writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from safetensors.torch import load_file, save_file
+
+from unildr_lab import UniLaDiR, UniLaDiRConfig
+from unildr_lab.chain import Example, Piece, Step
+from unildr_lab.distributed import DistEnv, DistributedTrainer, ExampleNoise, init_distributed, shard
+from unildr_lab.train import TrainConfig, Trainer
+
+CFG = dict(hidden_size=32, num_layers=2, num_heads=4, d_latent=16, vocab_size=24,
+           feature_dims={"image": 6}, max_positions=64, max_blocks=4, max_answer_tokens=2)
+TRAIN = dict(steps=4, lr=1e-2, warmup_frac=0.0, ckpt_every=2, log_every=1, progress=False, seed=3)
+GLOBAL_BATCH = 4
+
+
+def global_batch(step: int) -> list[Example]:
+    """Examples of one shape (so every shard holds the same number of tokens), new content
+    every step: x = 2 tokens + 1 image patch; s_1 text, s_2 image; y = 1 token."""
+    g = torch.Generator().manual_seed(100 + step)
+    out = []
+    for _ in range(GLOBAL_BATCH):
+        tokens = lambda n: torch.randint(5, 24, (n,), generator=g)       # noqa: E731
+        x = [Piece("text", tokens(2)), Piece("image", torch.randn(1, 6, generator=g))]
+        steps = [Step("text", tokens(2)), Step("image", torch.randn(2, 6, generator=g))]
+        out.append(Example(x, steps, Piece("text", tokens(1))))
+    return out
+
+
+def loss_fn(model, batch, step):
+    return model.loss(batch)
+
+
+def make_trainer(env: DistEnv, out: Path | None, example_noise: bool = True, cls=DistributedTrainer):
+    torch.manual_seed(0)
+    model = UniLaDiR(UniLaDiRConfig(**CFG))
+    kw = dict(env=env, example_noise=example_noise) if cls is DistributedTrainer else {}
+    return cls(model, TrainConfig(**TRAIN), global_batch, loss_fn, out=out, **kw), model
+
+
+def _no_save(*args, **kwargs):
+    raise AssertionError("a rank other than 0 wrote a checkpoint")
+
+
+def _worker(rank: int, world: int, port: int, out: str, results: str) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    import unildr_lab.train as train_module
+    if rank:
+        train_module.save_model = _no_save
+    env = init_distributed()
+    assert (env.rank, env.world_size) == (rank, world)
+    trainer, model = make_trainer(env, Path(out) / "full")
+    res = trainer.fit()
+    save_file({n: p.detach().contiguous() for n, p in model.named_parameters()},
+              str(Path(results) / f"rank{rank}.safetensors"))
+    (Path(results) / f"rank{rank}.json").write_text(json.dumps(res.history))
+    make_trainer(env, Path(out) / "resumed")[0].fit(stop_at=2)     # interrupted after 2 steps ...
+    trainer, model = make_trainer(env, Path(out) / "resumed")
+    trainer.fit(resume=True)                                        # ... every rank reads it back
+    save_file({n: p.detach().contiguous() for n, p in model.named_parameters()},
+              str(Path(results) / f"resumed{rank}.safetensors"))
+    torch.distributed.destroy_process_group()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_shard():
+    assert shard(list(range(6)), 1, 3) == [1, 4]
+    assert sum((shard(list(range(6)), r, 2) for r in range(2)), []) == [0, 2, 4, 1, 3, 5]
+    with pytest.raises(ValueError, match="does not split evenly over 4"):
+        shard(list(range(6)), 0, 4)
+
+
+def test_single_process_by_default(monkeypatch):
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    assert init_distributed() == DistEnv(0, 1)
+
+
+def test_one_process_without_example_noise_is_the_plain_trainer():
+    a, ma = make_trainer(DistEnv(), None, example_noise=False)
+    b, mb = make_trainer(DistEnv(), None, cls=Trainer)
+    ha, hb = a.fit().history, b.fit().history
+    assert [r["total"] for r in ha] == [r["total"] for r in hb]
+    for (n, p), (_, q) in zip(ma.named_parameters(), mb.named_parameters(), strict=True):
+        assert torch.equal(p, q), n
+
+
+def test_example_noise_does_not_depend_on_the_split():
+    torch.manual_seed(0)
+    model = UniLaDiR(UniLaDiRConfig(**CFG))
+    noise = ExampleNoise(model.generator)
+    z = torch.randn(4, 4, 16)
+    noise.seeds = [11, 12, 13, 14]
+    whole = noise.training_inputs(z)
+    noise.seeds = [12, 14]
+    part = noise.training_inputs(z[[1, 3]])
+    assert torch.equal(part.z_in, whole.z_in[[1, 3]]) and torch.equal(part.t, whole.t[[1, 3]])
+    noise.seeds = [1]
+    with pytest.raises(ValueError, match="1 noise seeds for 4 thought blocks"):
+        noise.training_inputs(z)
+
+
+def test_two_processes_equal_one(tmp_path):
+    out, results = tmp_path / "ckpt", tmp_path / "results"
+    results.mkdir()
+    mp.spawn(_worker, args=(2, free_port(), str(out), str(results)), nprocs=2, join=True)
+
+    ref_trainer, ref = make_trainer(DistEnv(), None)
+    ref_hist = ref_trainer.fit().history
+    for rank in (0, 1):
+        hist = json.loads((results / f"rank{rank}.json").read_text())
+        assert [r["step"] for r in hist] == [r["step"] for r in ref_hist]
+        for key in ("total", "cont", "out", "stop", "diff", "grad_norm"):
+            got, want = [r[key] for r in hist], [r[key] for r in ref_hist]
+            assert got == pytest.approx(want, rel=1e-5, abs=1e-6), key
+        params = load_file(str(results / f"rank{rank}.safetensors"))
+        for n, p in ref.named_parameters():
+            # AdamW divides by sqrt(v): float summation-order differences grow to ~1e-6
+            torch.testing.assert_close(params[n], p.detach(), rtol=1e-4, atol=1e-5)
+    p0, p1 = (load_file(str(results / f"rank{r}.safetensors")) for r in (0, 1))
+    assert all(torch.equal(p0[n], p1[n]) for n in p0)                # DDP keeps the replicas equal
+    ckpt = load_file(str(out / "full" / "model.safetensors"))        # written by rank 0 only
+    assert all(torch.equal(ckpt[n], p0[n]) for n in p0)
+    assert json.loads((out / "full" / "trainer.json").read_text())["step"] == TRAIN["steps"]
+    for r in (0, 1):                          # resuming continues to the uninterrupted result
+        resumed = load_file(str(results / f"resumed{r}.safetensors"))
+        assert all(torch.equal(resumed[n], p0[n]) for n in p0)

@@ -1,0 +1,265 @@
+"""Data-parallel training for the kit's :class:`~unildr_lab.train.Trainer` (SPEC §7).
+
+    torchrun --standalone --nproc_per_node 2 -m unildr_lab.distributed \
+        --task pointer-chase --variant unildr --steps 800 --out runs/dp2
+    python -m unildr_lab.distributed ...           # the same script, one process (the default)
+
+Every process builds the same model; ``batch_fn(step)`` returns the *global* batch and rank r
+keeps examples ``r::world_size`` (:func:`shard`); the loss runs through
+``DistributedDataParallel`` (gloo on CPU), which averages the gradients over the processes
+during ``backward``; only rank 0 writes checkpoints, every rank reads them on ``--resume``.
+``accelerate launch`` sets the same environment (RANK, WORLD_SIZE, MASTER_ADDR/PORT) as
+``torchrun``, so it runs this script too.
+
+**What equals what.** The kit's losses are token means. The mean of the shard losses equals the
+global loss when every shard holds the same number of examples *and tokens* (e.g. examples
+of one shape); otherwise data parallelism weighs shards equally, as usual. The noise of the
+flow objective (``eps_i``, ``t_i`` of each block, paper Eq. 4) is drawn by the model from
+torch's global RNG, so it would depend on how the batch is split: :class:`ExampleNoise` draws
+it instead from a seed of ``(seed, step, global example index, block)``, the same whatever the
+split and on resume. With it, N processes give the parameters of one process on the same
+global batch up to float summation order (tests/test_distributed.py). Not covered: the noise
+of the flow-matching *action* head (``UniLaDiR._continuation``), still global-RNG.
+
+**DeepSpeed ZeRO-1 (GPU, Janus size) through accelerate.** ZeRO-1 shards the AdamW moments
+over the GPUs (the 1.5 B model's fp32 moments alone are 12 GB). DeepSpeed owns backward and
+the optimizer step, so it needs the loop below instead of ``Trainer.fit`` (the Trainer would
+need a ``backward``/``step`` hook to host it); config: ``benchmarks/accelerate_zero1.yaml``::
+
+    accelerate launch --config_file benchmarks/accelerate_zero1.yaml train_janus.py
+
+    accelerator = Accelerator()                          # reads the DeepSpeed section
+    step_module, opt = accelerator.prepare(LossModule(model), torch.optim.AdamW(params, lr))
+    for step in range(steps):
+        examples = shard(batch_fn(step), accelerator.process_index, accelerator.num_processes)
+        terms = step_module(loss_fn, examples, step)
+        accelerator.backward(terms.total)                # ZeRO-1: reduce-scatter of gradients
+        accelerator.clip_grad_norm_(step_module.parameters(), 1.0)
+        opt.step(); opt.zero_grad()
+        if accelerator.is_main_process and step % ckpt_every == 0:
+            save_model(out, accelerator.unwrap_model(step_module).model, config)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass, replace
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from . import flow
+from .generators import NoisyBlocks
+from .model import LossTerms
+from .train import Trainer
+
+
+@dataclass(frozen=True)
+class DistEnv:
+    """Where this process sits: rank in [0, world_size); world_size 1 = single process."""
+
+    rank: int = 0
+    world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(backend: str = "gloo") -> DistEnv:
+    """Join the process group ``torchrun``/``accelerate launch`` describe in the environment
+    (RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT); without them, a single process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return DistEnv()
+    rank = int(os.environ["RANK"])
+    if not dist.is_initialized():
+        dist.init_process_group(backend, rank=rank, world_size=world)
+    return DistEnv(rank, world)
+
+
+def shard(batch: list, rank: int, world_size: int) -> list:
+    """Rank r's part of a global batch: examples ``r::world_size`` (equal sizes required, so
+    that the shard losses average to the global loss)."""
+    if len(batch) % world_size:
+        raise ValueError(f"a global batch of {len(batch)} examples does not split evenly over "
+                         f"{world_size} processes; use a batch size divisible by {world_size}")
+    return batch[rank::world_size]
+
+
+class ExampleNoise:
+    """The model's latent generator, with the flow noise drawn per example (see module doc).
+
+    Before each loss the trainer sets ``seeds``: one int per thought block of the shard, in the
+    order the model concatenates them (examples in order, blocks 1..K_b). Block i then gets
+    ``eps_i ~ N(0, I)`` and ``t_i ~ U[0, 1]`` from ``torch.Generator().manual_seed(seeds[i])``.
+    Regression generators (l2, cosine) draw nothing and are passed through.
+    """
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.seeds: list[int] | None = None
+
+    def __getattr__(self, name):                    # name, loss, sample, trajectory_length
+        if name == "inner":                         # not set yet (copy/pickle): no recursion
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def training_inputs(self, z_star: torch.Tensor) -> NoisyBlocks:
+        if self.inner.name != "flow" or self.seeds is None:
+            return self.inner.training_inputs(z_star)
+        z = z_star.detach()                                                        # sg(z*)  (N, Q, d)
+        if len(self.seeds) != z.shape[0]:
+            raise ValueError(f"{len(self.seeds)} noise seeds for {z.shape[0]} thought blocks")
+        eps, t = [], []
+        for s in self.seeds:
+            g = torch.Generator().manual_seed(s)
+            eps.append(torch.randn(z.shape[1:], generator=g))
+            t.append(torch.rand((), generator=g))
+        eps = torch.stack(eps).to(z)                                               # (N, Q, d)
+        t = torch.stack(t).to(z)                                                   # (N,)
+        return NoisyBlocks(flow.interpolate(eps, z, t), t, flow.velocity_target(eps, z))
+
+
+def block_seeds(seed: int, step: int, indices: list[int], examples: list) -> list[int]:
+    """One seed per thought block of ``examples`` (global batch positions ``indices``)."""
+    return [((seed * 1_000_003 + step) * 100_003 + i) * 1_009 + k
+            for i, ex in zip(indices, examples, strict=True) for k in range(ex.n_steps)]
+
+
+class LossModule(nn.Module):
+    """``forward(loss_fn, examples, step) = loss_fn(model, examples, step)``: the loss as a module
+    call, so DDP (or an accelerate/DeepSpeed engine) sees the forward it must synchronise."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, loss_fn, examples, step):
+        return loss_fn(self.model, examples, step)
+
+
+@dataclass
+class _AllReducedTerms(LossTerms):
+    """Shard loss terms whose logged floats are the means over all processes."""
+
+    def floats(self) -> dict[str, float]:
+        keys = ("cont", "out", "stop", "diff", "total")
+        vals = torch.stack([getattr(self, k).detach().float() for k in keys])
+        dist.all_reduce(vals)
+        return dict(zip(keys, (vals / dist.get_world_size()).tolist(), strict=True))
+
+
+class DistributedTrainer(Trainer):
+    """:class:`Trainer` over ``env.world_size`` processes (one process: a plain Trainer, plus
+    per-example noise if ``example_noise``). ``batch_fn(step)`` returns the global batch."""
+
+    def __init__(self, model: nn.Module, cfg, batch_fn, loss_fn, out=None, eval_fn=None,
+                 extra_config=None, on_step=None, env: DistEnv | None = None,
+                 example_noise: bool = True):
+        self.env = env or init_distributed()
+        self._global_batch, self._loss_fn = batch_fn, loss_fn
+        cfg = replace(cfg, progress=cfg.progress and self.env.is_main)
+        super().__init__(model, cfg, self._shard, self._sharded_loss, out, eval_fn,
+                         extra_config, on_step)
+        self.noise = None
+        if example_noise and hasattr(model, "generator"):
+            self.noise = model.generator = ExampleNoise(getattr(model.generator, "inner", model.generator))
+        self.ddp = None
+        if self.env.world_size > 1:
+            # find_unused_parameters: which heads and placeholders a batch uses depends on its
+            # chains; parameters unused on every rank keep grad None, as in one process
+            self.ddp = nn.parallel.DistributedDataParallel(LossModule(model),
+                                                           find_unused_parameters=True)
+
+    def _shard(self, step: int):
+        batch = self._global_batch(step)
+        idx = list(range(len(batch)))
+        return shard(idx, self.env.rank, self.env.world_size), shard(batch, self.env.rank,
+                                                                     self.env.world_size)
+
+    def _sharded_loss(self, model, batch, step):
+        idx, examples = batch
+        if self.noise is not None:
+            self.noise.seeds = block_seeds(self.cfg.seed, step, idx, examples)
+        try:
+            if self.ddp is None:
+                return self._loss_fn(model, examples, step)
+            t = self.ddp(self._loss_fn, examples, step)
+            return _AllReducedTerms(t.cont, t.out, t.stop, t.diff, t.total)
+        finally:
+            if self.noise is not None:
+                self.noise.seeds = None     # a loss outside the trainer draws as usual
+
+    def save(self) -> None:
+        if self.env.is_main:
+            super().save()
+        if self.env.world_size > 1:
+            dist.barrier()                   # the checkpoint is complete before anyone reads it
+
+    def _evaluate(self) -> None:
+        if self.env.is_main:
+            super()._evaluate()
+
+
+# --- the command ---------------------------------------------------------------------------------
+
+def train_distributed(task_name: str, variant: str, seed: int, out, steps: int | None = None,
+                      backbone: str = "tiny", resume: bool = False, progress: bool = True,
+                      **train_overrides):
+    """:func:`unildr_lab.runs.train`, data parallel over the processes of this launch."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from .checkpoint import write_json
+    from .model import UniLaDiR
+    from .runs import method_loss, model_config, stage_switch
+    from .tasks import get_task
+    from .train import TrainConfig
+
+    env = init_distributed()
+    task = get_task(task_name)
+    torch.manual_seed(seed)
+    model = UniLaDiR(model_config(task, variant, backbone))
+    tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
+                          **({"steps": steps} if steps else {}), **train_overrides})
+    trainer = DistributedTrainer(
+        model, tcfg, batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
+        loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
+        on_step=stage_switch(tcfg.steps), env=env,
+        extra_config={"task": task.name, "variant": variant, "seed": seed,
+                      "task_config": asdict(task.cfg), "world_size": env.world_size})
+    res = trainer.fit(resume=resume)
+    if env.is_main and out is not None:
+        write_json(Path(out) / "metrics.json", {"task": task.name, "variant": variant, "seed": seed,
+                                                "steps": res.step, "train_seconds": res.seconds,
+                                                "world_size": env.world_size,
+                                                "history": res.history})
+    if env.world_size > 1:
+        dist.destroy_process_group()
+    return model
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m unildr_lab.distributed",
+                                description="data-parallel training (run under torchrun)")
+    p.add_argument("--task", default="pointer-chase", choices=("pointer-chase", "tabletop"))
+    p.add_argument("--variant", default="unildr")
+    p.add_argument("--backbone", default="tiny", choices=("tiny", "janus-tiny"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None, help="global batch (default: the preset)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--resume", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(max(1, torch.get_num_threads() // int(os.environ.get("WORLD_SIZE", "1"))))
+    extra = {"batch_size": args.batch_size} if args.batch_size else {}
+    train_distributed(args.task, args.variant, args.seed, args.out, args.steps, args.backbone,
+                      args.resume, **extra)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
