@@ -15,7 +15,7 @@ def _cmd_train(args) -> int:
 
     out = Path(args.out)
     train(args.task, args.variant, args.seed, out, steps=args.steps, backbone=args.backbone,
-          resume=args.resume, progress=not args.quiet, eval_n=args.eval_n)
+          resume=args.resume, progress=not args.quiet, eval_n=args.eval_n, janus_path=args.janus_path)
     metrics = json.loads((out / "metrics.json").read_text())
     last = metrics["history"][-1] if metrics["history"] else {}
     print(f"trained {args.task}/{args.variant} seed {args.seed}: {metrics['steps']} steps in "
@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--task", default="pointer-chase", choices=("pointer-chase", "tabletop"))
     t.add_argument("--variant", default="unildr", choices=sorted(VARIANTS))
     t.add_argument("--backbone", default="tiny", choices=("tiny", "janus-tiny", "janus"))
+    t.add_argument("--janus-path", default=None,
+                   help="local Janus-Pro checkpoint folder (with --backbone janus); never downloaded")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--steps", type=int, default=None, help="training steps (default: the task preset)")
     t.add_argument("--out", required=True, help="output folder")

@@ -41,15 +41,26 @@ def stage_switch(total_steps: int):
     return on_step
 
 
+def backbone_fields(backbone: str, janus_path: str | None) -> dict:
+    """Config fields a backbone fixes: for real Janus weights, the checkpoint's own sizes."""
+    if backbone != "janus":
+        return {}
+    if not janus_path:
+        raise ValueError("--backbone janus needs --janus-path: a local Janus-Pro checkpoint folder")
+    from .backbones.janus import janus_checkpoint_fields
+    return {"janus_path": str(janus_path), **janus_checkpoint_fields(janus_path)}
+
+
 def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int | None = None,
           backbone: str = "tiny", resume: bool = False, progress: bool = True,
-          eval_n: int = 0, stop_at: int | None = None, task=None, **train_overrides):
+          eval_n: int = 0, stop_at: int | None = None, task=None, janus_path: str | None = None,
+          **train_overrides):
     """Train one run; writes ``out/{model.safetensors, config.json, metrics.json}``. Returns the model."""
     import torch
 
     task = task or get_task(task_name)
     torch.manual_seed(seed)                          # the initial weights depend on the seed
-    cfg = model_config(task, variant, backbone)
+    cfg = model_config(task, variant, backbone, **backbone_fields(backbone, janus_path))
     model = UniLaDiR(cfg)
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
