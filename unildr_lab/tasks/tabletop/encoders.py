@@ -7,10 +7,13 @@ encoders of the paper's VLA (App. B.2) at toy scale.
 
 - :class:`FrozenImageEncoder`  image (S, S, 3) uint8 -> (S/p)^2 patch tokens (N_img, F_img):
   a fixed random patch projection plus a fixed sinusoidal code of the patch's (row, col);
-- :class:`FrozenCloudEncoder`  cloud (N, 6) float -> G*G group tokens (N_pc, F_pc): points are
-  grouped by a fixed G x G grid over the table, each point gets fixed random ReLU features of
-  its (local xyz, rgb), pooled per group by mean and max (a random, untrained PointNet), plus
-  a fixed sinusoidal code of the cell;
+- :class:`PaletteCloudEncoder`  cloud (N, 6) float -> 16 group tokens (N_pc, F_pc): points are
+  grouped by fixed anchors in (colour, height) space and summarised by pooled statistics
+  (the default; the stand-in for a *pretrained* semantic point encoder);
+- :class:`FrozenCloudEncoder`  cloud (N, 6) float -> G*G group tokens: points are grouped by a
+  fixed G x G grid over the table, each point gets fixed random ReLU features of its
+  (local xyz, rgb), pooled per group by mean and max (a random, untrained PointNet), plus a
+  fixed sinusoidal code of the cell;
 - :func:`encode_state`  robot state (8,) -> one token (1, 8), the identity.
 """
 
@@ -106,48 +109,54 @@ class FrozenCloudEncoder:
 
 
 class PaletteCloudEncoder:
-    """Frozen *semantic* grouped point encoder: cloud (N, 6) -> tokens (G*G, 5C + 2) float32.
+    """Frozen *semantic* point encoder: cloud (N, 6) -> one token per fixed anchor (2C, 9 + C + 1).
 
     The stand-in for a pretrained point-cloud encoder whose features already separate
-    materials: every point gets soft memberships ``m_k = softmax_k(-|rgb - c_k|^2 / T)`` to C
-    fixed reference colours (the block/pad palette, the table, the dark gripper). Per cell of
-    the same fixed ``G x G`` grid as :class:`FrozenCloudEncoder` and per reference colour k the
-    token holds ``[mass_k, mean_k(x), mean_k(y), mean_k(z), max_k(z)]`` (membership-weighted,
-    table units; mass = sum of memberships / 16; zeros where a colour is absent), then the
-    cell centre ``(c_x, c_y)``. Positions are absolute, so "where is the red block" is a
-    linear read-out of the token that holds red mass. No learned or data-dependent part.
+    materials. Points are grouped by fixed anchors in (colour, height) space: the C reference
+    colours (the block/pad palette, the table, the dark gripper; a point joins the nearest
+    one) times two levels, *flat* (z < 1 cm: table, pads) and *raised* (blocks, gripper), so
+    the red pad and the red block land in different groups. Token g holds
+    ``[present, mass, mean x, mean y, mean z, min z, max z, std x, std y]`` of its points
+    (table units; mass = count / 32; zeros when empty) followed by the anchor's fixed identity
+    code (one-hot colour, level flag). Every group is always emitted, in a fixed order.
     """
 
-    def __init__(self, grid: int = 4, temperature: float = 0.01):
+    FLAT_Z = 0.01
+
+    def __init__(self):
         from .observe import GRIPPER_RGB, TABLE_RGB
         from .scene import PALETTE
 
-        self.grid, self.temperature = grid, temperature
         self.refs = torch.tensor(np.concatenate([PALETTE, TABLE_RGB[None], GRIPPER_RGB[None]]))  # (C, 3)
-        r, c = torch.meshgrid(torch.arange(grid), torch.arange(grid), indexing="ij")
-        self.centres = (torch.stack((c, r), dim=-1).reshape(-1, 2).float() + 0.5) / grid  # (G*G, 2)
-        self.width = 5 * len(self.refs) + 2
+        C = len(self.refs)
+        colour = torch.eye(C).repeat_interleave(2, dim=0)                                 # (2C, C)
+        level = torch.tensor([0.0, 1.0]).repeat(C)[:, None]                               # (2C, 1)
+        self.identity = torch.cat((colour, level), dim=1)                                 # (2C, C+1)
+        self.width = 9 + C + 1
 
     @property
     def n_tokens(self) -> int:
-        return self.grid * self.grid
+        return 2 * len(self.refs)
 
     def __call__(self, cloud: np.ndarray) -> Tensor:
         if cloud.ndim != 2 or cloud.shape[1] != 6:
             raise ValueError(f"cloud must be (N, 6) = (xyz, rgb), got {cloud.shape}")
-        G, C = self.grid, len(self.refs)
-        pts = torch.as_tensor(np.asarray(cloud, dtype=np.float32))                     # (N, 6)
-        ij = (pts[:, [1, 0]] * G).floor().clamp(0, G - 1)                              # (N, 2)
-        cell = (ij[:, 0] * G + ij[:, 1]).long()                                        # (N,)
-        xyz = pts[:, :3]                                                               # (N, 3)
-        m = torch.softmax(-torch.cdist(pts[:, 3:], self.refs).pow(2) / self.temperature, dim=1)  # (N, C)
-        mass = torch.zeros(G * G, C).index_add_(0, cell, m)                            # (G*G, C)
-        moments = torch.zeros(G * G, C, 3).index_add_(0, cell, m[:, :, None] * xyz[:, None, :])
-        mean = moments / mass.clamp(min=1e-3)[:, :, None]                              # (G*G, C, 3)
-        top = m.new_zeros(G * G, C).scatter_reduce_(
-            0, cell[:, None].expand(-1, C), m * xyz[:, 2:3], "amax", include_self=False)  # (G*G, C)
-        feats = torch.cat((mass[:, :, None] / 16, mean, top[:, :, None]), dim=2)       # (G*G, C, 5)
-        return torch.cat((feats.reshape(G * G, 5 * C), self.centres), dim=1)
+        n_groups = self.n_tokens
+        pts = torch.as_tensor(np.asarray(cloud, dtype=np.float32))                       # (N, 6)
+        xyz = pts[:, :3]
+        colour = torch.cdist(pts[:, 3:], self.refs).argmin(1)                             # (N,)
+        group = 2 * colour + (xyz[:, 2] >= self.FLAT_Z).long()                            # (N,)
+        count = torch.zeros(n_groups).index_add_(0, group, torch.ones(len(group)))        # (2C,)
+        n = count.clamp(min=1)[:, None]
+        mean = torch.zeros(n_groups, 3).index_add_(0, group, xyz) / n                      # (2C, 3)
+        sq = torch.zeros(n_groups, 2).index_add_(0, group, xyz[:, :2] ** 2) / n
+        std = (sq - mean[:, :2] ** 2).clamp(min=0).sqrt()                                 # (2C, 2)
+        idx = group[:, None]
+        zmin = torch.zeros(n_groups, 1).scatter_reduce_(0, idx, xyz[:, 2:3], "amin", include_self=False)
+        zmax = torch.zeros(n_groups, 1).scatter_reduce_(0, idx, xyz[:, 2:3], "amax", include_self=False)
+        present = (count > 0).float()[:, None]
+        feats = torch.cat((present, count[:, None] / 32, mean, zmin, zmax, std), dim=1)   # (2C, 9)
+        return torch.cat((feats * present, self.identity), dim=1)
 
 
 def encode_state(state: np.ndarray) -> Tensor:

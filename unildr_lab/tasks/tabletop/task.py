@@ -172,7 +172,7 @@ class Tabletop:
         self.vocab = Vocab(WORDS)
         self.image_encoder = FrozenImageEncoder(c.image_size, c.patch, c.image_width, c.encoder_seed)
         if c.cloud_encoder == "palette":
-            self.cloud_encoder = PaletteCloudEncoder(c.cloud_grid)
+            self.cloud_encoder = PaletteCloudEncoder()
         else:
             self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
         self.sim_config = TabletopConfig()
