@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 STAMP   := .venv/.env-stamp
 export UNILDR_FAST ?= 0
 
-.PHONY: setup lab test reproduce lint
+.PHONY: setup lab test lint
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -21,10 +21,6 @@ lab: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	UNILDR_FAST=1 $(PY) -m pytest tests notebooks --nbval-lax --nbval-current-env -p no:cacheprovider --durations=15
-
-## The headless main job: every ablation, three seeds, figures/ and results tables.
-reproduce: $(STAMP)
-	$(PY) -m unildr_lab reproduce
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

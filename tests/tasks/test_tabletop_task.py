@@ -15,6 +15,7 @@ from unildr_lab.tasks.tabletop import (
     FAMILIES,
     FrozenCloudEncoder,
     FrozenImageEncoder,
+    PaletteCloudEncoder,
     Tabletop,
     TabletopEnv,
     control_rate,
@@ -58,8 +59,8 @@ def test_frozen_encoders_are_deterministic_and_shaped(task):
     scene = TabletopEnv().reset(1, "sort")
     img, cloud = render(scene, 32), point_cloud(scene, 256, seed=2)
     enc = task.encode(task.observe(scene, 1))
-    assert enc.image.shape == (16, task.cfg.image_width) and enc.cloud.shape == (16, task.cfg.cloud_width)
-    assert enc.state.shape == (1, 8)
+    assert enc.image.shape == (16, task.cfg.image_width)
+    assert enc.cloud.shape == (16, task.feature_dims["pointcloud"]) and enc.state.shape == (1, 8)
     assert torch.equal(FrozenImageEncoder(seed=5)(img), FrozenImageEncoder(seed=5)(img))
     assert not torch.equal(FrozenImageEncoder(seed=5)(img), FrozenImageEncoder(seed=6)(img))
     e = FrozenCloudEncoder()
@@ -68,10 +69,29 @@ def test_frozen_encoders_are_deterministic_and_shaped(task):
     one_cell = cloud[(cloud[:, 0] < 0.25) & (cloud[:, 1] < 0.25)]
     tokens = e(one_cell)
     assert torch.allclose(tokens[1:], e.pos[1:])                 # empty cells carry only position
+    random_task = Tabletop(**TINY_TASK, cloud_encoder="random", cloud_width=40)
+    assert random_task.encode(task.observe(scene, 1)).cloud.shape == (16, 40)
     with pytest.raises(ValueError, match="image must be"):
         FrozenImageEncoder()(img[:16])
     with pytest.raises(ValueError, match="cloud must be"):
         e(cloud[:, :3])
+
+
+def test_palette_encoder_finds_objects_relative_to_the_gripper():
+    scene = TabletopEnv().reset(2, "stack")
+    cloud = point_cloud(scene, 512, seed=0)
+    enc = PaletteCloudEncoder()
+    tokens = enc(cloud, scene.gripper_pos)                             # (16, 21)
+    assert tokens.shape == (enc.n_tokens, enc.width)
+    for i, c in enumerate(scene.block_colour):                         # raised group of colour c
+        tok = tokens[2 * int(c) + 1]
+        assert tok[0] == 1 and np.allclose(tok[2:4].numpy(), scene.block_pos[i, :2], atol=0.01)
+        rel = (scene.block_pos[i, :2] - scene.gripper_pos[:2]) * 4
+        assert np.allclose(tok[9:11].numpy(), rel, atol=0.05)
+    absent = [k for k in range(6) if k not in scene.block_colour and k not in scene.pad_colour]
+    assert all(tokens[2 * k, :12].abs().sum() == 0 and tokens[2 * k, 12 + k] == 1 for k in absent)
+    perm = np.random.default_rng(0).permutation(len(cloud))
+    assert torch.allclose(tokens, enc(cloud[perm], scene.gripper_pos), atol=1e-5)
 
 
 def test_action_normalisation_round_trips(task):

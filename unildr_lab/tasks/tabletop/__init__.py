@@ -10,7 +10,7 @@
 - :mod:`.rollout`  :class:`Policy`, :func:`rollout`, :func:`control_rate`.
 """
 
-from .encoders import FrozenCloudEncoder, FrozenImageEncoder, encode_state
+from .encoders import FrozenCloudEncoder, FrozenImageEncoder, PaletteCloudEncoder, encode_state
 from .expert import Demo, Keyframe, make_demos, plan_keyframes, run_expert
 from .families import WORDS, instruction, success
 from .observe import STATE_DIM, point_cloud, render, robot_state
@@ -36,6 +36,7 @@ __all__ = [
     "FrozenImageEncoder",
     "Keyframe",
     "Observation",
+    "PaletteCloudEncoder",
     "Policy",
     "Rollout",
     "Scene",

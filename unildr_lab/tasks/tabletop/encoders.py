@@ -132,13 +132,13 @@ class PaletteCloudEncoder:
         colour = torch.eye(C).repeat_interleave(2, dim=0)                                 # (2C, C)
         level = torch.tensor([0.0, 1.0]).repeat(C)[:, None]                               # (2C, 1)
         self.identity = torch.cat((colour, level), dim=1)                                 # (2C, C+1)
-        self.width = 9 + C + 1
+        self.width = 12 + C + 1
 
     @property
     def n_tokens(self) -> int:
         return 2 * len(self.refs)
 
-    def __call__(self, cloud: np.ndarray) -> Tensor:
+    def __call__(self, cloud: np.ndarray, grasp_point: np.ndarray | None = None) -> Tensor:
         if cloud.ndim != 2 or cloud.shape[1] != 6:
             raise ValueError(f"cloud must be (N, 6) = (xyz, rgb), got {cloud.shape}")
         n_groups = self.n_tokens
@@ -155,7 +155,9 @@ class PaletteCloudEncoder:
         zmin = torch.zeros(n_groups, 1).scatter_reduce_(0, idx, xyz[:, 2:3], "amin", include_self=False)
         zmax = torch.zeros(n_groups, 1).scatter_reduce_(0, idx, xyz[:, 2:3], "amax", include_self=False)
         present = (count > 0).float()[:, None]
-        feats = torch.cat((present, count[:, None] / 32, mean, zmin, zmax, std), dim=1)   # (2C, 9)
+        g = torch.zeros(3) if grasp_point is None else torch.as_tensor(np.asarray(grasp_point, np.float32))
+        rel = 4 * (mean - g)                                                              # (2C, 3)
+        feats = torch.cat((present, count[:, None] / 32, mean, zmin, zmax, std, rel), dim=1)  # (2C, 12)
         return torch.cat((feats * present, self.identity), dim=1)
 
 

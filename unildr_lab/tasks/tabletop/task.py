@@ -55,7 +55,11 @@ class TabletopTaskConfig:
     demos_per_family:  expert demos per family (paper: 100 per RLBench task).
     demo_seed:         ``make_demos`` seed of the training demos (reset seeds < 10^12).
     image_size, patch, image_width:   rendered image S x S, patch p, token width F_img.
-    cloud_points, cloud_grid, cloud_width:   N points, G x G groups, token width F_pc.
+    cloud_points:      N points of the sensed cloud.
+    cloud_encoder:     "palette" (default; :class:`.encoders.PaletteCloudEncoder`, semantic
+                       groups with gripper-relative positions, 16 tokens) or "random"
+                       (:class:`.encoders.FrozenCloudEncoder`: ``cloud_grid`` x ``cloud_grid``
+                       cells, token width ``cloud_width``); see DESIGN NOTES below.
     encoder_seed:      seed of the frozen encoders.
     action_horizon:    H, actions per chunk.
     ratios:            reasoning-to-action ratios r mixed in training (delta in [0, r)).
@@ -205,8 +209,11 @@ class Tabletop:
         """The frozen encoders on a full observation."""
         if obs.image is None or obs.cloud is None:
             raise ValueError("encode: the observation has no image / point cloud (observe(full=True))")
-        return Encoded(self.image_encoder(obs.image), self.cloud_encoder(obs.cloud),
-                       encode_state(obs.state))
+        if isinstance(self.cloud_encoder, PaletteCloudEncoder):
+            cloud = self.cloud_encoder(obs.cloud, obs.state[:3])
+        else:
+            cloud = self.cloud_encoder(obs.cloud)
+        return Encoded(self.image_encoder(obs.image), cloud, encode_state(obs.state))
 
     def instruction_ids(self, text: str) -> Tensor:
         if text not in self._instr:
