@@ -135,6 +135,12 @@ def test_example_targets_are_the_next_keyframe_and_padding_stands_still(task):
     assert torch.equal(direct.inputs[0].data, now.image)                # x at tau for `direct`
 
 
+def test_for_config_picks_the_observation_time_of_the_policy(task):
+    assert task.for_config(model_config(task, "unildr")) is task
+    direct = task.for_config(model_config(task, "direct"))
+    assert direct.cfg.observation == "decision" and direct.cfg.demos_per_family == task.cfg.demos_per_family
+
+
 def test_batches_are_pure_functions_of_seed_and_step(task):
     a, b = task.batch(5, 6, seed=1), Tabletop(**TINY_TASK).batch(5, 6, seed=1)
     assert [x.meta for x in a] == [x.meta for x in b]

@@ -21,11 +21,24 @@ step limit, yaw by the yaw limit, the grip {0, 1} to {-1, 1} (:meth:`Tabletop.no
 
 Glossary: ``tau0`` reasoning time, ``tau`` decision time, ``r`` = ``ratio``, ``H`` =
 ``action_horizon``, ``k`` keyframe index into ``demo.scenes``.
+
+Design notes (measured on 1 CPU thread, see the task's report):
+
+- The default point-cloud encoder is the *semantic* :class:`.encoders.PaletteCloudEncoder`
+  (groups by fixed (colour, height) anchors, positions also relative to the grasp point),
+  not a random grid PointNet: with the random one, a ``direct`` policy's open-loop action
+  direction (cosine to the expert's) reached only 0.25 after 2400 steps, 0.44 after 600
+  with the semantic one. Given the next keyframe's state as an oracle input, the same
+  network reaches 0.88 in 600 steps: inferring the subgoal from the scene is the hard part,
+  which is exactly what the latent chain is meant to carry.
+- ``observation`` exists because ``runs.train`` gives the task no variant: train ``direct``
+  with ``task=get_task("tabletop", observation="decision")`` so that its x is the current
+  observation, as the policy sees it at every decision.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -187,6 +200,14 @@ class Tabletop:
         self._encoded: dict[tuple[int, int], Encoded] = {}
         self._instr: dict[str, Tensor] = {}
 
+    def for_config(self, model_cfg) -> Tabletop:
+        """This task as a model of ``model_cfg`` should be trained on: x at tau0 for the latent
+        policy, at tau for ``reasoning=False`` (the hook ``runs.train`` could call)."""
+        want = "reasoning" if model_cfg.reasoning else "decision"
+        if want == self.cfg.observation:
+            return self
+        return Tabletop(TabletopTaskConfig(**{**asdict(self.cfg), "observation": want}))
+
     # --- shapes --------------------------------------------------------------------------
     @property
     def feature_dims(self) -> dict[str, int]:
@@ -320,7 +341,7 @@ class Tabletop:
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant."""
-        return dict(steps=1500, batch_size=32, lr=2e-3)
+        return dict(steps=2000, batch_size=32, lr=2e-3)
 
     # --- evaluation ----------------------------------------------------------------------
     def eval_episodes(self, n: int, data_seed: int) -> tuple[list[int], list[str]]:
