@@ -227,7 +227,8 @@ class Tabletop:
         return Observation(render(scene, self.cfg.image_size), cloud, state)
 
     def encode(self, obs: Observation) -> Encoded:
-        """The frozen encoders on a full observation."""
+        """The frozen encoders on a full observation (the palette cloud encoder also gets the
+        grasp point, from the proprioceptive state, for its gripper-relative positions)."""
         if obs.image is None or obs.cloud is None:
             raise ValueError("encode: the observation has no image / point cloud (observe(full=True))")
         if isinstance(self.cloud_encoder, PaletteCloudEncoder):
