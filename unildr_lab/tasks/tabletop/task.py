@@ -32,8 +32,17 @@ Design notes (measured on 1 CPU thread, see the task's report):
   network reaches 0.88 in 600 steps: inferring the subgoal from the scene is the hard part,
   which is exactly what the latent chain is meant to carry.
 - ``observation`` exists because ``runs.train`` gives the task no variant: train ``direct``
-  with ``task=get_task("tabletop", observation="decision")`` so that its x is the current
-  observation, as the policy sees it at every decision.
+  with ``task=get_task("tabletop", observation="decision")`` (or ``task.for_config(cfg)``)
+  so that its x is the current observation, as the policy sees it at every decision.
+- ``ode_steps=3`` for the thought blocks (the action head keeps 10): with 10 the latent
+  policy ran at about 0.6x the direct policy's decisions per second, with 3 at about 0.9x;
+  at this size the generated chains were no worse with 3 steps than with 10 or 30.
+- Status at the default preset (2000 steps, seed 0): the direct policy succeeds in about
+  19 % of held-out rollouts, the latent policy in none. Read with the teacher chain z* it
+  predicts the expert's action direction as well as the direct policy (cosine 0.78 vs
+  0.81) and follows a swapped chain (0.06), so it uses its latents; the *generated* chain
+  is the bottleneck (0.24): the thought-block generator has not learned the scene -> next
+  keyframe mapping in this budget.
 """
 
 from __future__ import annotations
@@ -332,7 +341,8 @@ class Tabletop:
 
     # --- presets -------------------------------------------------------------------------
     def model_preset(self) -> dict:
-        """UniLaDiRConfig fields of this toy, shared by every variant (the MoT action expert)."""
+        """UniLaDiRConfig fields of this toy, shared by every variant (the MoT action expert;
+        ``ode_steps=3``: see the design notes)."""
         return dict(output="action", mot=True, action_dim=ACTION_DIM,
                     action_horizon=self.cfg.action_horizon, hidden_size=96, num_layers=3,
                     num_heads=4, d_latent=32, n_query=4, max_blocks=4, max_answer_tokens=1,
@@ -341,7 +351,8 @@ class Tabletop:
                     ode_steps=3, action_steps=10)
 
     def train_preset(self) -> dict:
-        """TrainConfig fields of this toy, shared by every variant."""
+        """TrainConfig fields of this toy, shared by every variant (1 CPU thread: about 4 min
+        for ``direct``, 14 min for ``unildr``, whose three packed passes cost ~3.4x per step)."""
         return dict(steps=2000, batch_size=32, lr=2e-3)
 
     # --- evaluation ----------------------------------------------------------------------
