@@ -80,14 +80,6 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_shard():
     assert shard(list(range(6)), 1, 3) == [1, 4]
     assert sum((shard(list(range(6)), r, 2) for r in range(2)), []) == [0, 2, 4, 1, 3, 5]

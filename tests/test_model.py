@@ -18,15 +18,6 @@ BASE = dict(hidden_size=32, num_layers=2, num_heads=4, d_latent=16, vocab_size=2
 Q, DL = 4, 16
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny matrices: one thread is faster, and immune to other jobs on a 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def config(**kw) -> UniLaDiRConfig:
     return UniLaDiRConfig(**{**BASE, **kw})
 

@@ -30,14 +30,6 @@ BASE = dict(backbone="janus-tiny", hidden_size=D, num_layers=2, num_heads=4, max
             vocab_size=24, d_latent=16, feature_dims={"image": 6}, max_blocks=4, max_answer_tokens=3)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def config(**kw) -> UniLaDiRConfig:
     return UniLaDiRConfig(**{**BASE, **kw})
 

@@ -13,15 +13,6 @@ from unildr_lab.backbones import BackboneError, TinyConfig, TinyTransformer
 D = 32
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny matrices: one thread is faster, and immune to other jobs on a 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def backbone(n_experts=1, **kw) -> TinyTransformer:
     torch.manual_seed(0)
     cfg = dict(hidden_size=D, num_layers=2, num_heads=4, max_positions=64, n_experts=n_experts)
