@@ -1,4 +1,7 @@
-"""Log a tabletop rollout (or an expert demo) to a rerun recording (``.rrd``), step by step.
+"""Log a tabletop rollout (or an expert demo), or a run's training curves, to a rerun
+recording (``.rrd``).
+
+:func:`rollout_to_rrd`: one episode, step by step.
 
 Entities, on the sequence time line ``"step"`` (t = 0 .. T; actions exist for t < T):
 
@@ -12,13 +15,23 @@ Entities, on the sequence time line ``"step"`` (t = 0 .. T; actions exist for t 
 ``episode``                static text: family, instruction, seed, success
 =========================  =====================================================
 
-Open the file with ``rerun path.rrd``. Written atomically (temporary file + ``os.replace``),
-so a reader never sees half a recording.
+
+:func:`metrics_to_rrd`: the ``history`` of a ``metrics.json`` (one dict per logged step:
+``step``, ``total``, ``cont``, ``diff``, ``lr``, ...) as scalars ``train/<key>`` on the time
+line ``"step"``, and its ``evals`` as ``eval/<key>`` (nested dicts flattened:
+``eval/by_hops/3``); the run's other top-level fields go to the static text ``run``.
+
+Open a file with ``rerun path.rrd``. Both are written atomically (temporary file +
+``os.replace``), so a reader never sees half a recording.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -46,12 +59,7 @@ def rollout_to_rrd(record, path, image_size: int = 64, cloud_points: int = 256,
     actions = np.zeros((0, len(ACTION_NAMES))) if actions is None else np.asarray(actions)
     if actions.ndim != 2 or actions.shape[1] != len(ACTION_NAMES) or len(actions) >= len(scenes) + 1:
         raise ValueError(f"rollout_to_rrd: actions must be (T <= {len(scenes) - 1}, 7), got {actions.shape}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    rec = rr.RecordingStream(application_id, recording_id=f"{record.family}-{record.seed}")
-    rec.save(str(tmp))
-    try:
+    with _recording(path, application_id, f"{record.family}-{record.seed}") as rec:
         text = (f"family: {record.family}\ninstruction: {record.instruction}\n"
                 f"seed: {record.seed}\nsuccess: {bool(record.success)}\nsteps: {len(scenes) - 1}")
         rec.log("episode", rr.TextDocument(text), static=True)
@@ -70,8 +78,65 @@ def rollout_to_rrd(record, path, image_size: int = 64, cloud_points: int = 256,
             if t < len(actions):
                 for name, v in zip(ACTION_NAMES, actions[t], strict=True):
                     rec.log(f"action/{name}", rr.Scalars(float(v)))
+    return Path(path)
+
+
+@contextmanager
+def _recording(path, application_id: str, recording_id: str) -> Iterator[rr.RecordingStream]:
+    """A recording stream saved to a temporary file that replaces ``path`` on success only."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    rec.save(str(tmp))
+    try:
+        yield rec
         rec.flush()
-    finally:
+    except BaseException:
         rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
+    rec.disconnect()
     os.replace(tmp, path)
-    return path
+
+
+def _scalars(row: dict, prefix: str = "") -> Iterator[tuple[str, float]]:
+    """(name, value) of the finite numbers in ``row``, nested dicts as ``a/b``; skips ``step``,
+    booleans, strings and lists (e.g. an evaluation's per-example ``correct``)."""
+    for key, v in row.items():
+        name = f"{prefix}{key}"
+        if isinstance(v, dict):
+            yield from _scalars(v, f"{name}/")
+        elif isinstance(v, int | float) and not isinstance(v, bool) and name != "step":
+            if math.isfinite(v):
+                yield name, float(v)
+
+
+def metrics_to_rrd(metrics, path, application_id: str = "unildr_lab.training",
+                   recording_id: str | None = None) -> Path:
+    """Write training curves to ``path`` and return the path.
+
+    ``metrics`` is a ``metrics.json`` path, its parsed dict (``history``, optional ``evals``,
+    other fields) or a bare history: a list of dicts that each carry ``step``.
+    """
+    if isinstance(metrics, str | os.PathLike):
+        metrics = json.loads(Path(metrics).read_text())
+    data = {"history": list(metrics)} if isinstance(metrics, list | tuple) else dict(metrics)
+    history, evals = list(data.get("history") or []), list(data.get("evals") or [])
+    if not history and not evals:
+        raise ValueError("metrics_to_rrd: no history and no evals to record")
+    for i, row in enumerate(history + evals):
+        if not isinstance(row, dict) or "step" not in row:
+            raise ValueError(f"metrics_to_rrd: row {i} has no 'step': {row!r}")
+    if recording_id is None:
+        recording_id = "-".join(str(data[k]) for k in ("task", "variant", "seed") if k in data) or "run"
+    with _recording(path, application_id, recording_id) as rec:
+        info = {k: v for k, v in data.items() if k not in ("history", "evals")}
+        if info:
+            rec.log("run", rr.TextDocument("\n".join(f"{k}: {v}" for k, v in info.items())), static=True)
+        for group, rows in (("train", history), ("eval", evals)):
+            for row in rows:
+                rec.set_time(TIMELINE, sequence=int(row["step"]))
+                for name, v in _scalars(row):
+                    rec.log(f"{group}/{name}", rr.Scalars(v))
+    return Path(path)

@@ -1,4 +1,5 @@
-"""Show a tabletop scene in viser: its point cloud, the gripper frame and a trajectory line.
+"""Show a tabletop scene in viser: its point cloud, the gripper frame and a trajectory line;
+and latent flow trajectories in 3-D as polylines.
 
 Offline by construction (SPEC §8): :func:`start_server` binds 127.0.0.1 by default, on a
 free port when none is given; :func:`serving` is the context manager that stops it again::
@@ -6,14 +7,21 @@ free port when none is given; :func:`serving` is the context manager that stops 
     with serving() as server:
         handles = add_scene(server, scene, point_cloud(scene), trajectory=path_xyz)
         print(f"open http://127.0.0.1:{server.get_port()}")
+        export_html(server, "figures/scene.html")     # self-contained, opens without a server
+        show_inline(server)                           # in a notebook: the scene in an iframe
+
+A scene is serialised by viser itself (``server.scene.as_html()``: the viewer's single-file
+client with the scene's messages embedded), so the HTML needs no server and no network.
 """
 
 from __future__ import annotations
 
+import os
 import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -100,3 +108,95 @@ def add_scene(server_or_scene, scene: Scene, cloud: np.ndarray, trajectory: np.n
                                                  axes_length=axes_length / 2,
                                                  axes_radius=axes_length / 30)
     return handles
+
+
+# --- latent trajectories as polylines -------------------------------------------------------
+@dataclass
+class PathHandles:
+    """What :func:`add_latent_paths` added: the polylines, the start points and the end points
+    (and the clean targets, or None)."""
+
+    lines: object
+    starts: object
+    ends: object
+    targets: object | None = None
+
+    @property
+    def names(self) -> list[str]:
+        return [h.name for h in (self.lines, self.starts, self.ends, self.targets) if h is not None]
+
+
+def _rgb(colors, P: int) -> np.ndarray:
+    """(P, 3) float colours in [0, 1] from None (tab10 cycle), one colour (3,) or (P, 3)."""
+    if colors is None:
+        import matplotlib.pyplot as plt
+
+        return np.array([plt.get_cmap("tab10")(i % 10)[:3] for i in range(P)])
+    c = np.asarray(colors, dtype=np.float64)
+    c = c / 255.0 if c.max() > 1.0 else c
+    c = np.broadcast_to(c, (P, 3)) if c.shape == (3,) else c
+    if c.shape != (P, 3):
+        raise ValueError(f"colors must be (3,) or (P, 3) = ({P}, 3), got {c.shape}")
+    return c
+
+
+def add_latent_paths(server_or_scene, paths: np.ndarray, colors=None, targets: np.ndarray | None = None,
+                     prefix: str = "/latents", thickness: float = 0.01,
+                     point_size: float = 0.04) -> PathHandles:
+    """Add P polylines ``paths`` (P, T, 3) (e.g. :meth:`ProjectedPaths.polylines` of a 3-D
+    projection: one flow path per thought token) under ``prefix``: the lines, the starts
+    (noise, grey) and the ends (path colour); ``targets`` (P, 3) adds the clean tokens z*."""
+    api = getattr(server_or_scene, "scene", server_or_scene)
+    p = np.asarray(paths, dtype=np.float32)
+    if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] < 2:
+        raise ValueError(f"paths must be (P, T >= 2, 3), got {p.shape}")
+    P, T, _ = p.shape
+    rgb = _rgb(colors, P)
+    segments = np.stack([p[:, :-1], p[:, 1:]], axis=2).reshape(P * (T - 1), 2, 3)   # (P*(T-1), 2, 3)
+    seg_rgb = np.repeat(rgb, T - 1, axis=0)[:, None, :].repeat(2, axis=1)             # (P*(T-1), 2, 3)
+    prefix = "/" + prefix.strip("/")
+    handles = PathHandles(
+        lines=api.add_line_segments(f"{prefix}/paths", segments, (seg_rgb * 255).astype(np.uint8),
+                                    thickness=thickness),
+        starts=api.add_point_cloud(f"{prefix}/noise", p[:, 0], np.full((P, 3), 0.55),
+                                   point_size=point_size),
+        ends=api.add_point_cloud(f"{prefix}/ends", p[:, -1], rgb, point_size=point_size * 1.2),
+    )
+    if targets is not None:
+        tg = np.asarray(targets, dtype=np.float32)
+        if tg.shape != (P, 3):
+            raise ValueError(f"targets must be (P, 3) = ({P}, 3), got {tg.shape}")
+        handles.targets = api.add_point_cloud(f"{prefix}/targets", tg, np.zeros((P, 3)),
+                                              point_size=point_size * 1.5, point_shape="diamond")
+    return handles
+
+
+# --- a scene without a server: self-contained HTML, inline notebook display ----------------
+def scene_html(server, dark_mode: bool = False) -> str:
+    """The current scene of ``server`` as one self-contained HTML document (viser's client
+    with the serialised scene embedded)."""
+    return server.scene.as_html(dark_mode=dark_mode)
+
+
+def export_html(server, path, dark_mode: bool = False) -> Path:
+    """Write :func:`scene_html` to ``path`` atomically; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(scene_html(server, dark_mode), encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def show_inline(server, height: int = 420, dark_mode: bool = False) -> bool:
+    """Show the scene inline when running under IPython (an iframe of :func:`scene_html`);
+    returns whether it did. Outside IPython it does nothing: viser's own fallback would open a
+    web browser, which a script or a test must not do."""
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return False
+    if get_ipython() is None:
+        return False
+    server.scene.show(height=height, dark_mode=dark_mode)
+    return True
