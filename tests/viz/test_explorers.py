@@ -33,21 +33,36 @@ def test_mask_view_diffusion_reads():
 
 
 def test_intervention_view_pairs_conditions(pc_model, pc_task):
-    intact = intervention_view(pc_model, pc_task, index=1, kind="intact", n=4, data_seed=3)
-    zeroed = intervention_view(pc_model, pc_task, index=1, kind="zeroed", n=4, data_seed=3)
-    ex = pc_task.sample(4, seed=3)[1]
+    intact = intervention_view(pc_model, pc_task, index=0, kind="intact", n=4, data_seed=3)
+    zeroed = intervention_view(pc_model, pc_task, index=0, kind="zeroed", n=4, data_seed=3)
+    ex = pc_task.sample(4, seed=3)[0]
     gen = pc_model.generate(pc_task.sample(4, seed=3), generator=torch.Generator().manual_seed(3))
-    assert intact["answer_intact"] == intact["answer_intervened"] == pc_task.vocab.decode(gen.answers[1])
+    assert intact["answer_intact"] == intact["answer_intervened"] == pc_task.vocab.decode(gen.answers[0])
     assert intact["changed"] is False and intact["truth"] == ex.meta["answer"]
     assert zeroed["answer_intact"] == intact["answer_intact"] and zeroed["K"] == intact["K"]
     assert zeroed["norms_intact"] == intact["norms_intact"]
-    assert zeroed["norms_intervened"] == [0.0] * zeroed["K"]
-    assert zeroed["changed"] is (zeroed["K"] > 0)
+    assert zeroed["K"] == int(gen.n_blocks[0]) > 0
+    assert zeroed["norms_intervened"] == [0.0] * zeroed["K"] and zeroed["changed"] is True
     assert zeroed["correct_intervened"] == (zeroed["answer_intervened"] == ex.meta["answer"])
     with pytest.raises(ValueError, match="kind"):
         intervention_view(pc_model, pc_task, kind="reversed")
     with pytest.raises(ValueError, match="index"):
         intervention_view(pc_model, pc_task, index=9, n=4)
+
+
+def test_intervention_view_on_actions(make_model):
+    from unildr_lab.tasks import get_task
+
+    task = get_task("tabletop")
+    model = make_model(task, seed=2)             # a random stop head that does start chains here
+    for index in range(3):
+        intact = intervention_view(model, task, index=index, kind="intact", n=3)
+        zeroed = intervention_view(model, task, index=index, kind="zeroed", n=3)
+        assert intact["actions_intact"].shape == (model.cfg.action_horizon, model.cfg.action_dim)
+        np.testing.assert_array_equal(zeroed["actions_intact"], intact["actions_intact"])
+        assert intact["action_change"] == 0.0                   # the same action noise both times
+        assert (zeroed["action_change"] > 0.0) is zeroed["changed"] is (zeroed["K"] > 0)
+    assert any(intervention_view(model, task, index=i, n=3)["K"] > 0 for i in range(3))
 
 
 def test_ode_view_walks_the_path(pc_model, pc_examples):

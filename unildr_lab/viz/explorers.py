@@ -42,8 +42,9 @@ def _chains_norm(chain: torch.Tensor) -> list[float]:
 def intervention_view(model, task, index: int = 0, kind: str = "zeroed", n: int = 8,
                       data_seed: int = 0) -> dict:
     """Example ``index`` of ``task.sample(n, data_seed)``: its generated chain and output, and
-    the output after intervention ``kind`` (paper App. B.4), paired as in the evaluation
-    (same noise generator seed, same chain before the intervention).
+    the output after intervention ``kind`` (paper App. B.4), paired: one chain generated
+    (noise from a generator seeded with ``data_seed``), then both outputs decoded from fresh
+    hidden states with the same action noise, so only the chain differs.
 
     Returns ``kind``, ``index``, ``K`` (generated blocks), ``norms_intact`` /
     ``norms_intervened`` (per-block norms), ``changed`` (whether the chain was altered) and
@@ -59,9 +60,14 @@ def intervention_view(model, task, index: int = 0, kind: str = "zeroed", n: int 
     model.eval()
     try:
         examples = task.sample(n, seed=data_seed)
-        gen = model.generate(examples, generator=torch.Generator().manual_seed(data_seed))
+        gen = model.generate(examples, generator=torch.Generator().manual_seed(data_seed), decode=False)
         latents, _ = intervene(gen.latents, kind, seed=data_seed)
-        after = gen if kind == "intact" else model.decode(examples, latents)
+
+        def decode(chains):      # the same action noise for both chains: only the chain differs
+            return model.decode(examples, chains, generator=torch.Generator().manual_seed(data_seed + 1))
+
+        before = decode(gen.latents)
+        after = before if kind == "intact" else decode(latents)
     finally:
         model.train(was_training)
     before_z, after_z = gen.latents[index], latents[index]
@@ -70,12 +76,12 @@ def intervention_view(model, task, index: int = 0, kind: str = "zeroed", n: int 
            "changed": not (before_z.shape == after_z.shape and torch.equal(before_z, after_z))}
     ex = examples[index]
     if model.cfg.output == "text":
-        a0, a1 = gen.answers[index], after.answers[index]
+        a0, a1 = before.answers[index], after.answers[index]
         out.update(truth=ex.meta.get("answer"), answer_intact=task.vocab.decode(a0),
                    answer_intervened=task.vocab.decode(a1), correct_intact=bool(task.is_correct(ex, a0)),
                    correct_intervened=bool(task.is_correct(ex, a1)))
     else:
-        a0 = gen.actions[index].float().cpu().numpy()                           # (H, A)
+        a0 = before.actions[index].float().cpu().numpy()                        # (H, A)
         a1 = after.actions[index].float().cpu().numpy()
         out.update(actions_intact=a0, actions_intervened=a1, action_change=float(np.linalg.norm(a1 - a0)))
     return out
