@@ -11,10 +11,9 @@ not depend on the weights). The same measurement is part of ``benchmarks/run.py`
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
+from timing import paired_medians, single_thread
 
 from unildr_lab import UniLaDiR, UniLaDiRConfig
 from unildr_lab.chain import Example, Piece
@@ -30,25 +29,21 @@ def make(batch: int, x_len: int, seed: int = 0):
     return model, exs
 
 
-def time_generation(model, exs, K: int, steps: int, use_cache: bool, reps: int) -> float:
-    times = []
-    for r in range(reps + 1):
-        g = torch.Generator().manual_seed(r)
-        t0 = time.perf_counter()
-        model.generate(exs, force_blocks=[K] * len(exs), steps=steps, generator=g, use_cache=use_cache,
-                       decode=False)
-        if r:                                   # the first repetition is the warm-up
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def generation(model, exs, K: int, steps: int, use_cache: bool):
+    """One timed call: K blocks per example, ``steps`` Euler steps each, no output decoding."""
+    return lambda: model.generate(exs, force_blocks=[K] * len(exs), steps=steps, use_cache=use_cache,
+                                  generator=torch.Generator().manual_seed(0), decode=False)
 
 
 def measure(blocks=(1, 2, 4, 8), steps: int = 10, reps: int = 5, batch: int = 1, x_len: int = 24):
+    """Median seconds with and without the cache (calls interleaved) and their ratio, per K."""
     model, exs = make(batch, x_len)
     rows = []
     for K in blocks:
-        cached = time_generation(model, exs, K, steps, True, reps)
-        uncached = time_generation(model, exs, K, steps, False, reps)
-        rows.append({"K": K, "cached_s": cached, "uncached_s": uncached, "speedup": uncached / cached})
+        t = paired_medians({"cached": generation(model, exs, K, steps, True),
+                            "uncached": generation(model, exs, K, steps, False)}, reps)
+        rows.append({"K": K, "batch": batch, "cached_s": t["cached"], "uncached_s": t["uncached"],
+                     "speedup": t["uncached"] / t["cached"]})
     return rows
 
 
@@ -59,6 +54,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--batch", type=int, default=1)
     args = ap.parse_args()
+    single_thread()
     print(f"{'K':>3} {'cached s':>10} {'uncached s':>11} {'speed-up':>9}")
     for r in measure(args.blocks, args.steps, args.reps, args.batch):
         print(f"{r['K']:>3} {r['cached_s']:>10.4f} {r['uncached_s']:>11.4f} {r['speedup']:>8.2f}x")

@@ -1,0 +1,75 @@
+"""Decisions per second of the latent tabletop policy against the direct policy (batch 1).
+
+    python benchmarks/control_rate.py [--reps 3] [--decisions 160]
+
+Times :func:`unildr_lab.tasks.tabletop.rollout.control_rate` (the paper's protocol: observation
+encoding, reasoning updates and action prediction are timed; rendering, point-cloud sampling
+and simulator stepping are not) for randomly initialised models of the tabletop preset: the
+latent policy (``unildr``) with one reasoning chain every 4 decisions, and ``direct``.
+
+Speed does not depend on the weights, except through the chain length K that the stop head
+chooses. A trained policy generates the task's three blocks (image, point cloud, state) at
+every update, so the latent model's stop head is set to always continue and ``max_blocks``
+to 3 (K = 3, 3 ODE steps each), and, as the worst case, to the preset's ``max_blocks`` = 4.
+The same measurement is part of ``benchmarks/run.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+
+import torch
+from timing import single_thread
+
+from unildr_lab import UniLaDiR
+from unildr_lab.runs import model_config
+from unildr_lab.tasks import get_task
+from unildr_lab.tasks.tabletop.rollout import control_rate
+
+
+def make_policy_model(task, variant: str, blocks: int | None = None, seed: int = 0) -> UniLaDiR:
+    """A random model of the tabletop preset; with ``blocks`` the stop head always says <bot>,
+    so every reasoning update generates exactly ``blocks`` thought blocks."""
+    torch.manual_seed(seed)
+    if blocks is None:
+        return UniLaDiR(model_config(task, variant)).eval()
+    model = UniLaDiR(model_config(task, variant, max_blocks=blocks)).eval()
+    with torch.no_grad():
+        model.heads.stop.weight.zero_()
+        model.heads.stop.bias.copy_(torch.tensor([-30.0, 30.0]))   # logits of (end, continue)
+    return model
+
+
+def measure(reps: int = 3, decisions: int = 160, warmup: int = 20, reason_every: int = 4) -> dict:
+    """Median decisions per second over ``reps`` runs of :func:`control_rate` per policy (each run
+    after its own warm-up decisions; the policies take turns, so machine noise hits them alike)."""
+    task = get_task("tabletop")
+    max_blocks = model_config(task, "unildr").max_blocks
+    models = {"direct": make_policy_model(task, "direct"),
+              **{K: make_policy_model(task, "unildr", K) for K in (3, max_blocks)}}
+    rates: dict = {name: [] for name in models}
+    for r in range(reps):
+        for name, model in models.items():
+            rates[name].append(control_rate(model, task, seed=r, warmup=warmup, decisions=decisions,
+                                            reason_every=reason_every).decisions_per_second)
+    direct = statistics.median(rates.pop("direct"))
+    rows = [{"K": K, "latent_dps": statistics.median(v), "direct_dps": direct,
+             "ratio": statistics.median(v) / direct} for K, v in rates.items()]
+    return {"reason_every": reason_every, "decisions": decisions, "batch": 1, "rows": rows}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--decisions", type=int, default=160)
+    args = ap.parse_args()
+    single_thread()
+    res = measure(args.reps, args.decisions)
+    print(f"{'K':>3} {'latent dec/s':>13} {'direct dec/s':>13} {'ratio':>6}")
+    for r in res["rows"]:
+        print(f"{r['K']:>3} {r['latent_dps']:>13.1f} {r['direct_dps']:>13.1f} {r['ratio']:>5.2f}x")
+
+
+if __name__ == "__main__":
+    main()
