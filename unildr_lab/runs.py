@@ -54,13 +54,18 @@ def backbone_fields(backbone: str, janus_path: str | None) -> dict:
 def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int | None = None,
           backbone: str = "tiny", resume: bool = False, progress: bool = True,
           eval_n: int = 0, stop_at: int | None = None, task=None, janus_path: str | None = None,
-          **train_overrides):
-    """Train one run; writes ``out/{model.safetensors, config.json, metrics.json}``. Returns the model."""
+          model_overrides: dict | None = None, **train_overrides):
+    """Train one run; writes ``out/{model.safetensors, config.json, metrics.json}``. Returns the model.
+
+    ``model_overrides`` replaces fields of the task's model preset (e.g. a smaller width in
+    tests); ``train_overrides`` fields of its :class:`TrainConfig` preset.
+    """
     import torch
 
     task = task or get_task(task_name)
     torch.manual_seed(seed)                          # the initial weights depend on the seed
-    cfg = model_config(task, variant, backbone, **backbone_fields(backbone, janus_path))
+    cfg = model_config(task, variant, backbone, **{**(model_overrides or {}),
+                                                   **backbone_fields(backbone, janus_path)})
     model = UniLaDiR(cfg)
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
