@@ -90,11 +90,15 @@ class Embedder(nn.Module):
             self.action_in = nn.Linear(cfg.action_dim, D)
             self.action_pos = nn.Parameter(0.02 * torch.randn(cfg.action_horizon, D))
 
-    def block(self, z: Tensor, kind: str, t: Tensor | None = None) -> Tensor:
-        """Thought block(s) z (N, Q, d_latent) -> (N, Q, D); noisy blocks add the time embedding of t (N,)."""
+    def block(self, z: Tensor, kind: str, t: Tensor | None = None,
+              time_emb: Tensor | None = None) -> Tensor:
+        """Thought block(s) z (N, Q, d_latent) -> (N, Q, D); noisy blocks add the time embedding of
+        t (N,), or ``time_emb`` (N, D) when it is already known (the sampler's memo)."""
         h = self.latent_in(z) + self.features.kind_vec(kind)
-        if t is not None:
-            h = h + self.time(t)[:, None, :]
+        if time_emb is None and t is not None:
+            time_emb = self.time(t)
+        if time_emb is not None:
+            h = h + time_emb[:, None, :]
         return h
 
     def target_placeholders(self, modality: str, length: int) -> Tensor:
@@ -111,7 +115,9 @@ class Embedder(nn.Module):
         shifted = torch.cat((ids.new_full((1,), SOT), ids[:-1]))
         return self.features.embed("text", shifted) + self.features.kind_vec(kind)
 
-    def actions(self, a_t: Tensor, t: Tensor) -> Tensor:
-        """Noisy action chunk a_t (N, H, A) at flow time t (N,) -> action-query inputs (N, H, D)."""
-        return (self.action_in(a_t) + self.action_pos[: a_t.shape[1]] + self.time(t)[:, None, :]
+    def actions(self, a_t: Tensor, t: Tensor, time_emb: Tensor | None = None) -> Tensor:
+        """Noisy action chunk a_t (N, H, A) at flow time t (N,) -> action-query inputs (N, H, D);
+        ``time_emb`` (N, D) replaces ``self.time(t)`` when it is already known."""
+        time_emb = self.time(t) if time_emb is None else time_emb
+        return (self.action_in(a_t) + self.action_pos[: a_t.shape[1]] + time_emb[:, None, :]
                 + self.features.kind_vec("output"))

@@ -6,7 +6,10 @@
               ->  greedy answer decoding (text) or the 10-step flow-matching action head
 
 The prefix ``[x; z_1; ...]`` lives in a KV cache, so each ODE step runs only the noisy
-block's ``Q`` tokens. ``use_cache=False`` recomputes the whole sequence at every call instead
+block's ``Q`` tokens; its mask, positions and expert ids are made once per block
+(:class:`StepInputs`) and each flow time is embedded once (:class:`TimeEmbeddings`), so an
+ODE step is the noisy block's embedding, one backbone call and the velocity head.
+``use_cache=False`` recomputes the whole sequence at every call instead
 (same result; kept for tests and the benchmark). Examples of a batch stop at different
 times: an example that has stopped keeps running in the batch, but what it appends is
 masked out of its keys and its positions do not advance, so its output is as if alone.
@@ -45,6 +48,40 @@ class Generation:
     trajectories: list[Tensor] | None = None
 
 
+@dataclass
+class StepInputs:
+    """Mask, positions and expert ids of ``n`` new tokens that read the current prefix.
+
+    They depend only on the prefix, so every ODE step of a block (and every step of an action
+    chunk) reuses one set, made by :meth:`Prefix.prepare`. Cached: mask (B, n, L_past + n) and
+    positions, experts (B, n). Uncached: the same for the whole rerun sequence, mask
+    (B, L_past + n, L_past + n) and positions, experts (B, L_past + n).
+    """
+
+    mask: Tensor
+    positions: Tensor
+    experts: Tensor | None
+
+
+class TimeEmbeddings:
+    """Flow-time embeddings by value: ``TimeEmbedding(t)`` for ``t`` (B,) -> (B, D).
+
+    Every block integrates over the same time grid, and so does every action chunk, so each t
+    is embedded once per prefix instead of once per ODE step. A prefix (like its KV cache) is
+    only valid for the weights it was made with, and the sampler runs without gradients.
+    """
+
+    def __init__(self, time: torch.nn.Module):
+        self.time = time
+        self.memo: dict[tuple[float, ...], Tensor] = {}
+
+    def __call__(self, t: Tensor) -> Tensor:
+        key = tuple(t.tolist())
+        if key not in self.memo:
+            self.memo[key] = self.time(t)
+        return self.memo[key]
+
+
 class Prefix:
     """The sequence read so far, as a KV cache (or, uncached, as embeddings to recompute).
 
@@ -59,8 +96,34 @@ class Prefix:
         self.cache = self.backbone.new_cache() if use_cache else None
         self.key_valid = torch.zeros(batch, 0, dtype=torch.bool, device=device)
         self.next_pos = torch.zeros(batch, dtype=torch.long, device=device)
+        self.times = TimeEmbeddings(model.embed.time)
         # uncached mode keeps everything needed to rerun the prefix
-        self.embeds = self.mask = self.positions = self.experts = None
+        self.embeds = None
+        self.mask = torch.zeros(batch, 0, 0, dtype=torch.bool, device=device)
+        self.positions = torch.zeros(batch, 0, dtype=torch.long, device=device)
+        self.experts = torch.zeros(batch, 0, dtype=torch.long, device=device) if model.cfg.mot else None
+
+    def prepare(self, n: int, inner: Tensor, expert: int = 0) -> StepInputs:
+        """Inputs of ``n`` new tokens that read the valid prefix and, among themselves, ``inner``
+        ((n, n) or (B, n, n)), routed to ``expert``."""
+        B, past = self.key_valid.shape
+        dev = self.key_valid.device
+        mask = torch.cat((self.key_valid[:, None, :].expand(B, n, past),
+                          inner.to(dev).expand(B, n, n)), dim=-1)                   # (B, n, Lp+n)
+        pos = self.next_pos[:, None] + torch.arange(n, device=dev)                  # (B, n)
+        experts = (torch.full((B, n), expert, dtype=torch.long, device=dev)
+                   if self.model.cfg.mot else None)
+        if self.use_cache:
+            return StepInputs(mask, pos, experts)
+        # uncached: the whole sequence [prefix; new] reruns; the prefix rows keep their mask
+        old = torch.cat((self.mask, self.mask.new_zeros(B, past, n)), dim=-1)       # (B, Lp, Lp+n)
+        return StepInputs(torch.cat((old, mask), dim=1), torch.cat((self.positions, pos), dim=1),
+                          None if experts is None else torch.cat((self.experts, experts), dim=1))
+
+    def read(self, emb: Tensor, step: StepInputs) -> Tensor:
+        """Hidden states (B, n, D) of new tokens emb (B, n, D) prepared as ``step``; the prefix
+        is left as it was (an ODE step of a block, a step of an action chunk)."""
+        return self._forward(emb, step, update=False)
 
     def run(self, emb: Tensor, inner: Tensor, update: bool, active: Tensor | None = None,
             expert: int = 0, valid: Tensor | None = None) -> Tensor:
@@ -72,42 +135,26 @@ class Prefix:
         position advances by its number of valid tokens. Returns hidden states (B, n, D).
         """
         B, n, _ = emb.shape
-        dev = emb.device
         if active is None:
-            active = torch.ones(B, dtype=torch.bool, device=dev)
+            active = torch.ones(B, dtype=torch.bool, device=emb.device)
         if valid is None:
             valid = active[:, None].expand(B, n)
-        past = self.key_valid.shape[1]
-        mask = torch.cat((self.key_valid[:, None, :].expand(B, n, past),
-                          inner.to(dev).expand(B, n, n)), dim=-1)                   # (B, n, Lp+n)
-        pos = self.next_pos[:, None] + torch.arange(n, device=dev)                  # (B, n)
-        experts = (torch.full((B, n), expert, dtype=torch.long, device=dev)
-                   if self.model.cfg.mot else None)
-        if self.use_cache:
-            h = self.backbone(emb, mask, pos, experts, cache=self.cache, update_cache=update)
-        else:
-            h = self._recompute(emb, mask, pos, experts, update)
+        h = self._forward(emb, self.prepare(n, inner, expert), update)
         if update:
             self.key_valid = torch.cat((self.key_valid, valid), dim=1)
             self.next_pos = self.next_pos + valid.long().sum(1)
         return h
 
-    def _recompute(self, emb, mask, pos, experts, update):
-        B, n, D = emb.shape
-        if self.embeds is None:
-            self.embeds = emb.new_zeros(B, 0, D)
-            self.mask = torch.zeros(B, 0, 0, dtype=torch.bool, device=emb.device)
-            self.positions = pos.new_zeros(B, 0)
-            self.experts = None if experts is None else experts.new_zeros(B, 0)
-        past = self.embeds.shape[1]
-        old = torch.cat((self.mask, self.mask.new_zeros(B, past, n)), dim=-1)       # (B, Lp, Lp+n)
-        full_mask = torch.cat((old, mask), dim=1)                                    # (B, Lp+n, Lp+n)
-        full = torch.cat((self.embeds, emb), dim=1)
-        full_pos = torch.cat((self.positions, pos), dim=1)
-        full_exp = None if experts is None else torch.cat((self.experts, experts), dim=1)
-        h = self.backbone(full, full_mask, full_pos, full_exp)[:, past:]
+    def _forward(self, emb: Tensor, step: StepInputs, update: bool) -> Tensor:
+        if self.use_cache:
+            return self.backbone(emb, step.mask, step.positions, step.experts, cache=self.cache,
+                                 update_cache=update)
+        past = self.positions.shape[1]
+        full = emb if self.embeds is None else torch.cat((self.embeds, emb), dim=1)  # (B, Lp+n, D)
+        h = self.backbone(full, step.mask, step.positions, step.experts)[:, past:]
         if update:
-            self.embeds, self.mask, self.positions, self.experts = full, full_mask, full_pos, full_exp
+            self.embeds, self.mask, self.positions, self.experts = (full, step.mask, step.positions,
+                                                                    step.experts)
         return h
 
 
@@ -139,10 +186,10 @@ def _sample_block(model, prefix: Prefix, noise: Tensor, steps: int, method: str,
                   return_trajectory: bool) -> Tensor:
     """Denoise one block from noise (B, Q, d), reading the prefix, without changing it."""
     Q = noise.shape[1]
-    full = torch.ones(Q, Q, dtype=torch.bool)
+    step = prefix.prepare(Q, torch.ones(Q, Q, dtype=torch.bool))                   # every ODE step
 
     def predict(z: Tensor, t: Tensor) -> Tensor:
-        h = prefix.run(model.embed.block(z, "noisy", t), full, update=False)       # (B, Q, D)
+        h = prefix.read(model.embed.block(z, "noisy", time_emb=prefix.times(t)), step)  # (B, Q, D)
         return model.heads.velocity(h)                                              # (B, Q, d)
 
     return model.generator.sample(predict, noise, steps, method, return_trajectory)
@@ -182,11 +229,11 @@ def decode_output(model, prefix: Prefix, examples: list[Example],
     ctx = torch.stack(ctx).to(dev)                                                  # (B, C, D)
     C = ctx.shape[1]
     noise = torch.randn(B, H, A, generator=generator, dtype=like.dtype).to(dev)
-    full = torch.ones(C + H, C + H, dtype=torch.bool)
+    step = prefix.prepare(C + H, torch.ones(C + H, C + H, dtype=torch.bool), expert=1)
 
     def velocity(a: Tensor, t: Tensor) -> Tensor:
-        emb = torch.cat((ctx, model.embed.actions(a, t)), dim=1)                   # (B, C+H, D)
-        h = prefix.run(emb, full, update=False, expert=1)
+        emb = torch.cat((ctx, model.embed.actions(a, t, time_emb=prefix.times(t))), dim=1)  # (B, C+H, D)
+        h = prefix.read(emb, step)
         return model.heads.action(h[:, C:])
 
     from .flow import integrate

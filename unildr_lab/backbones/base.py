@@ -89,7 +89,11 @@ def check_inputs(inputs_embeds: Tensor, attn_mask: Tensor, hidden_size: int, max
         position_ids = position_ids.unsqueeze(0).expand(B, -1)
     if position_ids.shape != (B, L):
         raise BackboneError(f"position_ids must be ({L},) or ({B}, {L}), got {tuple(position_ids.shape)}")
-    if L and int(position_ids.max()) >= max_positions:
-        raise BackboneError(f"sequence reaches position {int(position_ids.max())}, longer than the "
-                            f"backbone allows (max_positions={max_positions})")
+    if L:
+        lo, hi = (int(v) for v in torch.aminmax(position_ids))
+        if lo < 0:
+            raise BackboneError(f"position_ids must be >= 0, got {lo}")
+        if hi >= max_positions:
+            raise BackboneError(f"sequence reaches position {hi}, longer than the "
+                                f"backbone allows (max_positions={max_positions})")
     return attn_mask.expand(B, -1, -1), position_ids

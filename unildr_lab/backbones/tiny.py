@@ -50,19 +50,34 @@ class RMSNorm(nn.Module):
         return self.weight * x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps)
 
 
-def rope_angles(positions: Tensor, hd: int, theta: float) -> tuple[Tensor, Tensor]:
-    """cos and sin of the rotary angles ``positions (B, L) * freq``, each (B, 1, L, hd), computed
-    once per forward and shared by every layer (channel j pairs with channel j + hd/2)."""
-    freq = theta ** (-torch.arange(0, hd, 2, device=positions.device, dtype=torch.float32) / hd)
-    ang = positions.float()[:, None, :, None] * freq                                      # (B,1,L,hd/2)
-    ang = torch.cat((ang, ang), dim=-1)
-    return ang.cos(), ang.sin()
+def rope_tables(max_positions: int, hd: int, theta: float) -> tuple[Tensor, Tensor]:
+    """cos and *signed* sin of the rotary angles ``p * freq`` of every position p < max_positions,
+    each (max_positions, hd), float32. Channel j pairs with channel j + hd/2; the sin of the
+    first half carries the minus sign of the rotation, so :func:`rope` is one roll, two
+    products and a sum. Made once per backbone: a forward only looks its positions up."""
+    freq = theta ** (-torch.arange(0, hd, 2, dtype=torch.float32) / hd)
+    ang = torch.arange(max_positions, dtype=torch.float32)[:, None] * freq               # (P, hd/2)
+    ang = torch.cat((ang, ang), dim=-1)                                                 # (P, hd)
+    sin = ang.sin()
+    return ang.cos(), torch.cat((-sin[:, : hd // 2], sin[:, hd // 2:]), dim=-1)
 
 
 def rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate channel pairs (j, j + hd/2) of ``x`` (B, H, L, hd) by the angles of :func:`rope_angles`."""
-    x1, x2 = x.chunk(2, dim=-1)
-    return x * cos.to(x.dtype) + torch.cat((-x2, x1), dim=-1) * sin.to(x.dtype)
+    """Rotate channel pairs (j, j + hd/2) of ``x`` (..., B, H, L, hd) by angles (B, 1, L, hd):
+    ``x * cos + (-x2, x1) * sin``, with ``(-x2, x1) * sin`` written as ``roll(x) * signed sin``
+    (bit-identical to splitting, negating and concatenating, in one op instead of four)."""
+    return x * cos.to(x.dtype) + x.roll(x.shape[-1] // 2, dims=-1) * sin.to(x.dtype)
+
+
+def attention_bias(mask: Tensor, dtype: torch.dtype) -> Tensor | None:
+    """The boolean mask (B, L, L_keys) as the additive mask SDPA adds to its scores, (B, 1, L, L_keys):
+    0 where a row may read, -inf elsewhere (what SDPA itself makes of a boolean mask, here once
+    for all layers instead of once per layer). None when every entry is True: adding 0 changes
+    no score, so SDPA without a mask gives the same result."""
+    if bool(mask.all()):
+        return None
+    bias = torch.zeros(mask.shape, dtype=dtype, device=mask.device)
+    return bias.masked_fill_(~mask, float("-inf"))[:, None]
 
 
 class Expert(nn.Module):
@@ -78,8 +93,9 @@ class Expert(nn.Module):
         self.down = nn.Linear(M, D, bias=False)
 
     def mlp(self, x: Tensor) -> Tensor:
-        gate, up = self.gate_up(self.norm2(x)).chunk(2, dim=-1)
-        return self.down(F.silu(gate) * up)
+        gu = self.gate_up(self.norm2(x))                                     # (B, L, 2M)
+        M = gu.shape[-1] // 2                                                # two slices: cheaper than chunk
+        return self.down(F.silu(gu[..., :M]) * gu[..., M:])
 
 
 def _route(x: Tensor, expert_ids: Tensor | None, n: int, fn) -> Tensor:
@@ -106,17 +122,21 @@ class Block(nn.Module):
         self.cfg = cfg
         self.experts = nn.ModuleList(Expert(cfg) for _ in range(cfg.n_experts))
 
-    def forward(self, x: Tensor, mask: Tensor, angles: tuple[Tensor, Tensor], expert_ids: Tensor | None,
+    def forward(self, x: Tensor, bias: Tensor | None, angles: tuple[Tensor, Tensor],
+                expert_ids: Tensor | None,
                 past: tuple[Tensor, Tensor] | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         B, L, D = x.shape
         H = self.cfg.num_heads
         n = self.cfg.n_experts
         qkv = _route(x, expert_ids, n, lambda e, t: self.experts[e].qkv(self.experts[e].norm1(t)))
-        q, k, v = qkv.view(B, L, 3, H, D // H).permute(2, 0, 3, 1, 4)        # each (B, H, L, hd)
-        q, k = rope(q, *angles), rope(k, *angles)
+        qkv = qkv.view(B, L, 3, H, D // H).permute(2, 0, 3, 1, 4)            # (3, B, H, L, hd)
+        qk = rope(qkv[:2], *angles)                                          # q and k together
+        q, k, v = qk[0], qk[1], qkv[2]                                       # each (B, H, L, hd)
         if past is not None:
             k, v = torch.cat((past[0], k), dim=2), torch.cat((past[1], v), dim=2)  # (B,H,Lp+L,hd)
-        att = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None])   # (B, H, L, hd)
+        if bias is not None and bias.dtype != q.dtype:                       # autocast: q is bf16
+            bias = bias.to(q.dtype)
+        att = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)        # (B, H, L, hd)
         att = att.transpose(1, 2).reshape(B, L, D)
         x = x + _route(att, expert_ids, n, lambda e, t: self.experts[e].proj(t))
         x = x + _route(x, expert_ids, n, lambda e, t: self.experts[e].mlp(t))
@@ -134,6 +154,7 @@ class TinyTransformer(nn.Module):
         self.n_experts = cfg.n_experts
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.num_layers))
         self.norms = nn.ModuleList(RMSNorm(cfg.hidden_size) for _ in range(cfg.n_experts))
+        self._rope: tuple[Tensor, Tensor] | None = None     # (cos, signed sin), made on first use
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -151,6 +172,17 @@ class TinyTransformer(nn.Module):
     def new_cache(self) -> KVCache:
         return KVCache()
 
+    def rope_angles(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+        """cos and signed sin at ``positions`` (B, L), each (B, 1, L, hd), shared by every layer.
+        The tables stay float32 (not buffers, so casting the model never rounds them), on the
+        device of the positions."""
+        if self._rope is None or self._rope[0].device != positions.device:
+            tables = rope_tables(self.max_positions, self.hidden_size // self.cfg.num_heads,
+                                 self.cfg.rope_theta)
+            self._rope = (tables[0].to(positions.device), tables[1].to(positions.device))
+        cos, sin = self._rope
+        return cos[positions][:, None], sin[positions][:, None]
+
     def forward(self, inputs_embeds: Tensor, attn_mask: Tensor, position_ids: Tensor | None = None,
                 expert_ids: Tensor | None = None, cache: KVCache | None = None,
                 update_cache: bool = True) -> Tensor:
@@ -159,11 +191,12 @@ class TinyTransformer(nn.Module):
                                        self.max_positions, position_ids, past_len)
         expert_ids = check_expert_ids(expert_ids, *inputs_embeds.shape[:2], self.n_experts)
         x = inputs_embeds
-        angles = rope_angles(positions, self.hidden_size // self.cfg.num_heads, self.cfg.rope_theta)
+        angles = self.rope_angles(positions)
+        bias = attention_bias(mask, x.dtype)
         new_layers = []
         for i, block in enumerate(self.blocks):
             past = cache.layers[i] if cache is not None and cache.layers else None
-            x, kv = block(x, mask, angles, expert_ids, past)
+            x, kv = block(x, bias, angles, expert_ids, past)
             new_layers.append(kv)
         if cache is not None and update_cache:
             cache.layers = new_layers
