@@ -20,6 +20,7 @@ import tempfile
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from .config import UniLaDiRConfig
@@ -79,7 +80,10 @@ def load_state(model, folder: Path) -> None:
     path = Path(folder) / "model.safetensors"
     if not path.exists():
         raise CheckpointError(f"{path} does not exist")
-    state = load_file(str(path))
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError) as err:      # e.g. a pickle or a truncated file; name the file
+        raise CheckpointError(f"{path} is not a readable safetensors file ({err})") from None
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))

@@ -14,8 +14,10 @@ def _cmd_train(args) -> int:
     from .runs import train
 
     out = Path(args.out)
+    extra = {"batch_size": args.batch_size} if args.batch_size else {}
     train(args.task, args.variant, args.seed, out, steps=args.steps, backbone=args.backbone,
-          resume=args.resume, progress=not args.quiet, eval_n=args.eval_n, janus_path=args.janus_path)
+          resume=args.resume, progress=not args.quiet, eval_n=args.eval_n, janus_path=args.janus_path,
+          **extra)
     metrics = json.loads((out / "metrics.json").read_text())
     last = metrics["history"][-1] if metrics["history"] else {}
     print(f"trained {args.task}/{args.variant} seed {args.seed}: {metrics['steps']} steps in "
@@ -28,6 +30,11 @@ def _cmd_evaluate(args) -> int:
     from .runs import load_run
 
     model, task, cfg_json = load_run(Path(args.checkpoint))
+    if args.intervention != "intact" and not model.cfg.reasoning:
+        # a model without a chain would report its intact accuracy under every intervention
+        raise ValueError(f"--intervention {args.intervention} needs a latent chain, but "
+                         f"{args.checkpoint} is a {cfg_json.get('variant', 'direct')!r} model "
+                         "(reasoning=False); use --intervention intact")
     data_seed = args.data_seed if args.data_seed is not None else 10_000 + int(cfg_json.get("seed", 0))
     res = task.evaluate(model, n=args.n, data_seed=data_seed, intervention=args.intervention,
                         progress=not args.quiet)
@@ -48,6 +55,19 @@ def _cmd_variants(args) -> int:
     return 0
 
 
+def _count(minimum: int):
+    """An argparse type: an integer >= ``minimum`` (so '--n 0' is an error, not a crash)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .variants import INTERVENTIONS, VARIANTS
 
@@ -62,10 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--janus-path", default=None,
                    help="local Janus-Pro checkpoint folder (with --backbone janus); never downloaded")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--steps", type=int, default=None, help="training steps (default: the task preset)")
+    t.add_argument("--steps", type=_count(1), default=None, help="training steps (default: the task preset)")
+    t.add_argument("--batch-size", type=_count(1), default=None,
+                   help="examples per step (default: the task preset)")
     t.add_argument("--out", required=True, help="output folder")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
-    t.add_argument("--eval-n", type=int, default=0, help="evaluate on N held-out examples at the end")
+    t.add_argument("--eval-n", type=_count(0), default=0, help="evaluate on N held-out examples at the end")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_train)
 
@@ -73,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("checkpoint")
     e.add_argument("--data-seed", type=int, default=None,
                    help="seed of the evaluation data (default 10000 + train seed; never a training seed)")
-    e.add_argument("--n", type=int, default=500)
+    e.add_argument("--n", type=_count(1), default=500, help="number of held-out examples")
     e.add_argument("--intervention", default="intact", choices=INTERVENTIONS)
     e.add_argument("--json", default=None, help="write the results to this JSON file")
     e.add_argument("--quiet", action="store_true")

@@ -24,6 +24,8 @@ def evaluate_answers(model, task, n: int = 500, data_seed: int = 10_000,
     ``stop_correct`` (fraction whose generated chain length equals the teacher's),
     ``unchanged`` (examples the intervention could not alter) and ``correct`` (per example).
     """
+    if n < 1:
+        raise ValueError(f"n must be >= 1 examples, got {n}")
     model.eval()
     examples = task.sample(n, seed=data_seed)
     gen_rng = torch.Generator().manual_seed(data_seed)

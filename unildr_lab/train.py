@@ -131,9 +131,7 @@ class Trainer:
     def fit(self, resume: bool = False, stop_at: int | None = None) -> TrainResult:
         """Train to ``cfg.steps`` (or stop early at ``stop_at``, leaving a resumable checkpoint)."""
         cfg = self.cfg
-        if resume:
-            self.restore()
-        else:
+        if not (resume and self.restore()):     # nothing to resume from: start as a fresh run
             torch.manual_seed(cfg.seed)
         model = self.model
         model.train()
@@ -166,8 +164,9 @@ class Trainer:
                 t0 = time.perf_counter()
                 self.save()
         self.result.seconds += time.perf_counter() - t0
-        if self.result.step >= cfg.steps and self.eval_fn is not None:
-            self._evaluate()
+        evaluated = bool(self.result.evals) and self.result.evals[-1]["step"] == self.result.step
+        if self.result.step >= cfg.steps and self.eval_fn is not None and not evaluated:
+            self._evaluate()             # once at the end, unless a periodic one just ran
         self.save()
         model.eval()
         return self.result

@@ -1,0 +1,282 @@
+"""The ``pointer-chase`` toy (SPEC §4): deterministic, training and held-out data never meet,
+the teacher chain (start cell then one cell per hop, text and image alternating) says what the
+puzzle says, and the frozen encoder's read-out of a rendered grid is exact."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from unildr_lab.tasks import get_task
+from unildr_lab.tasks.pointer_chase import (
+    DIM,
+    PALETTE,
+    FrozenPatchEncoder,
+    PointerChase,
+    PointerChaseConfig,
+    Puzzle,
+    cell_word,
+    make_puzzle,
+    render,
+)
+
+
+@pytest.fixture(scope="module")
+def task() -> PointerChase:
+    return PointerChase()
+
+
+def key(ex) -> tuple:
+    """A puzzle's identity: colours, pointers, start and hop count."""
+    p = ex.meta["puzzle"]
+    return (p.colours.tobytes(), p.pointers.tobytes(), tuple(p.start), p.hops)
+
+
+def raw_features(cfg: PointerChaseConfig, puzzle: Puzzle, highlight=None) -> torch.Tensor:
+    """What the encoder should read from ``render(cfg, puzzle, highlight)``, built from the puzzle:
+    per cell [colour one-hot (C); target cell one-hot (G*G); own cell one-hot (G*G); lit], the
+    colour and target zero for a cell greyed out by the highlight of another. (G*G, raw)"""
+    G, C = cfg.grid, cfg.n_colours
+    rows = []
+    for r in range(G):
+        for c in range(G):
+            seen = highlight is None or (r, c) == tuple(highlight)
+            colour, target, own = np.zeros(C), np.zeros(G * G), np.zeros(G * G)
+            if seen:
+                colour[puzzle.colours[r, c]] = 1
+                target[puzzle.pointers[r, c, 0] * G + puzzle.pointers[r, c, 1]] = 1
+            own[r * G + c] = 1
+            lit = [float(highlight is not None and (r, c) == tuple(highlight))]
+            rows.append(np.concatenate([colour, target, own, lit]))
+    return torch.tensor(np.stack(rows), dtype=torch.float32)
+
+
+def read_out(enc: FrozenPatchEncoder, feats: torch.Tensor) -> torch.Tensor:
+    """Undo the rotation: its rows are orthogonal with squared norm F / raw."""
+    raw, F = enc.rotation.shape
+    return feats @ enc.rotation.T * (raw / F)
+
+
+# --- determinism and data streams ---------------------------------------------------------------
+
+def test_same_seed_same_examples_other_seed_other_examples(task):
+    a, b, c = task.sample(20, seed=3), task.sample(20, seed=3), task.sample(20, seed=4)
+    assert [key(e) for e in a] == [key(e) for e in b]
+    for ea, eb in zip(a, b, strict=True):
+        assert all(torch.equal(p.data, q.data) for p, q in zip(ea.inputs, eb.inputs, strict=True))
+        assert all(torch.equal(s.features, t.features) for s, t in zip(ea.steps, eb.steps, strict=True))
+        assert torch.equal(ea.output.data, eb.output.data)
+    assert sum(key(x) == key(y) for x, y in zip(a, c, strict=True)) == 0
+    assert [key(e) for e in task.batch(2, 8, seed=0)] == [key(e) for e in PointerChase().batch(2, 8, seed=0)]
+    assert key(task.batch(2, 8, seed=0)[0]) != key(task.batch(3, 8, seed=0)[0])
+    assert key(task.batch(2, 8, seed=0)[0]) != key(task.batch(2, 8, seed=1)[0])
+
+
+def test_the_encoder_is_the_same_for_the_same_seed():
+    a, b = FrozenPatchEncoder(PointerChaseConfig()), FrozenPatchEncoder(PointerChaseConfig())
+    c = FrozenPatchEncoder(PointerChaseConfig(encoder_seed=7))
+    assert torch.equal(a.rotation, b.rotation) and not torch.equal(a.rotation, c.rotation)
+
+
+def test_training_and_held_out_streams_are_disjoint(task):
+    held_out = {key(e) for seed in (0, 1, 10_000) for e in task.sample(100, seed=seed)}
+    training = {key(e) for seed in (0, 1) for step in range(10) for e in task.batch(step, 16, seed)}
+    assert len(held_out) == 300 and len(training) == 320        # and no repeats within a stream
+    assert held_out.isdisjoint(training)
+
+
+def test_hops_cover_the_configured_range(task):
+    hops = [e.meta["hops"] for e in task.sample(200, seed=0)]
+    assert set(hops) == set(range(task.cfg.min_hops, task.cfg.max_hops + 1))
+    assert {e.meta["hops"] for e in task.sample(10, seed=0, hops=4)} == {4}
+
+
+# --- the chain ----------------------------------------------------------------------------------
+
+def test_the_chain_is_the_start_then_one_cell_per_hop_text_and_image_alternating(task):
+    cfg, v = task.cfg, task.vocab
+    for ex in task.sample(30, seed=5):
+        p: Puzzle = ex.meta["puzzle"]
+        cells = p.cells()
+        assert len(ex.steps) == ex.n_steps == p.hops + 1 == len(cells)
+        assert cells[0] == tuple(p.start) and cells[1:] == p.path()
+        for i, (step, (r, c)) in enumerate(zip(ex.steps, cells, strict=True)):
+            if i % 2 == 0:
+                assert step.modality == "text"
+                tr, tc = p.pointers[r, c]
+                colour = cfg.colours[p.colours[r, c]]
+                assert v.decode(step.features) == f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}"
+            else:
+                assert step.modality == "image"
+                assert torch.equal(step.features, task.encoder(render(cfg, p, highlight=(r, c))))
+                assert step.features.shape == (cfg.grid ** 2, cfg.feature_dim)
+            if i + 1 < len(cells):                      # each step points at the next
+                assert tuple(int(u) for u in p.pointers[r, c]) == cells[i + 1]
+
+
+def test_input_and_answer(task):
+    cfg, v = task.cfg, task.vocab
+    for ex in task.sample(30, seed=6):
+        p: Puzzle = ex.meta["puzzle"]
+        image, question = ex.inputs
+        assert image.modality == "image" and torch.equal(image.data, task.encoder(render(cfg, p)))
+        assert v.decode(question.data) == f"start {cell_word(*p.start)} hops {p.hops}"
+        r, c = p.path()[-1]
+        assert ex.meta["answer"] == cfg.colours[p.colours[r, c]] == v.decode(ex.output.data)
+        assert ex.output.modality == "text" and ex.output.length == 1
+
+
+def test_path_follows_the_pointers():
+    G = 3
+    pointers = np.zeros((G, G, 2), dtype=np.int64)
+    pointers[0, 0], pointers[1, 2], pointers[2, 1] = (1, 2), (2, 1), (0, 0)
+    p = Puzzle(np.zeros((G, G), dtype=np.int64), pointers, (0, 0), hops=4)
+    assert p.path() == [(1, 2), (2, 1), (0, 0), (1, 2)]
+    assert p.cells() == [(0, 0), (1, 2), (2, 1), (0, 0), (1, 2)]
+
+
+def test_no_pointer_names_its_own_cell():
+    cfg = PointerChaseConfig(grid=2, cell_px=6)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        p = make_puzzle(cfg, rng)
+        own = np.stack(np.meshgrid(np.arange(2), np.arange(2), indexing="ij"), -1)
+        assert not (p.pointers == own).all(-1).any()
+
+
+def test_is_correct(task):
+    ex = task.sample(1, seed=0)[0]
+    other = next(c for c in task.cfg.colours if c != ex.meta["answer"])
+    assert task.is_correct(ex, task.vocab.encode(ex.meta["answer"]))
+    assert task.is_correct(ex, ex.output.data)
+    assert not task.is_correct(ex, task.vocab.encode(other))
+    assert not task.is_correct(ex, task.vocab.encode(f"{ex.meta['answer']} {ex.meta['answer']}"))
+    assert not task.is_correct(ex, torch.tensor([], dtype=torch.long))
+
+
+# --- render and the frozen encoder --------------------------------------------------------------
+
+def test_render_draws_colours_pointers_and_the_highlight(task):
+    cfg = task.cfg
+    G, P = cfg.grid, cfg.cell_px
+    p = task.sample(1, seed=2)[0].meta["puzzle"]
+    img = render(cfg, p)
+    assert img.shape == (G * P, G * P, 3) and img.dtype == np.uint8
+    r, c = p.start
+    cell = img[r * P: (r + 1) * P, c * P: (c + 1) * P]
+    assert tuple(cell[P - 1, P - 1]) == PALETTE[cfg.colours[p.colours[r, c]]]
+    tr, tc = p.pointers[r, c]
+    assert (cell[0] == 255).all(-1).nonzero()[0].tolist() == [tr]     # row 0: the target's row
+    assert (cell[1] == 255).all(-1).nonzero()[0].tolist() == [tc]     # row 1: the target's column
+    lit = render(cfg, p, highlight=(r, c))
+    hl = lit[r * P: (r + 1) * P, c * P: (c + 1) * P]
+    assert (hl[P - 2:] == 255).all() and (hl[: P - 2] == cell[: P - 2]).all()
+    others = np.ones((G, G), bool)
+    others[r, c] = False
+    blocks = lit.reshape(G, P, G, P, 3).transpose(0, 2, 1, 3, 4)[others]
+    assert (blocks == DIM).all()                                        # every other cell greyed out
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_encoder_reads_the_image_exactly(task, seed):
+    cfg, enc = task.cfg, task.encoder
+    p = task.sample(1, seed=seed)[0].meta["puzzle"]
+    for hl in [None, *p.cells()]:
+        feats = enc(render(cfg, p, highlight=hl))
+        want = raw_features(cfg, p, hl)
+        torch.testing.assert_close(read_out(enc, feats), want, rtol=0, atol=1e-5)
+        torch.testing.assert_close(feats, want @ enc.rotation, rtol=0, atol=1e-5)
+
+
+def test_one_cells_colour_changes_only_that_cells_token(task):
+    cfg, enc = task.cfg, task.encoder
+    p = task.sample(1, seed=9)[0].meta["puzzle"]
+    q = Puzzle(p.colours.copy(), p.pointers.copy(), p.start, p.hops)
+    q.colours[1, 2] = (p.colours[1, 2] + 1) % cfg.n_colours
+    a, b = enc(render(cfg, p)), enc(render(cfg, q))
+    changed = (a != b).any(-1).nonzero().flatten().tolist()
+    assert changed == [1 * cfg.grid + 2]
+    diff = read_out(enc, b - a)[changed[0], : cfg.n_colours]
+    assert diff[q.colours[1, 2]] == pytest.approx(1, abs=1e-5)
+    assert diff[p.colours[1, 2]] == pytest.approx(-1, abs=1e-5)
+
+
+def test_a_highlight_lights_its_cell_and_blanks_the_others(task):
+    cfg, enc = task.cfg, task.encoder
+    G, C = cfg.grid, cfg.n_colours
+    p = task.sample(1, seed=11)[0].meta["puzzle"]
+    plain = read_out(enc, enc(render(cfg, p)))
+    cell = (2, 0)
+    lit = read_out(enc, enc(render(cfg, p, highlight=cell)))
+    k = cell[0] * G + cell[1]
+    delta = lit - plain
+    assert delta[k, -1] == pytest.approx(1, abs=1e-5)                  # lit
+    assert delta[k, :-1].abs().max() < 1e-5                            # colour, pointer, place kept
+    others = [i for i in range(G * G) if i != k]
+    assert lit[others, : C + G * G].abs().max() < 1e-5                 # colour and pointer zero
+    torch.testing.assert_close(lit[others, C + G * G:], plain[others, C + G * G:], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("grid,cell_px", [(2, 5), (3, 5), (4, 6), (5, 5), (9, 9)])
+def test_the_read_out_is_exact_on_other_grids(grid, cell_px):
+    cfg = PointerChaseConfig(grid=grid, cell_px=cell_px, feature_dim=8 + 2 * grid ** 2 + 1)
+    enc = FrozenPatchEncoder(cfg)
+    rng = np.random.default_rng(grid)
+    for _ in range(5):
+        p = make_puzzle(cfg, rng)
+        for hl in (None, tuple(p.start)):
+            torch.testing.assert_close(read_out(enc, enc(render(cfg, p, highlight=hl))),
+                                       raw_features(cfg, p, hl), rtol=0, atol=1e-4)
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: cell_px 3-4 passes validation, but the highlight's two "
+                   "white rows overwrite the pointer / background rows the encoder reads")
+@pytest.mark.parametrize("cell_px", [3, 4])
+def test_every_accepted_cell_size_reads_out_exactly(cell_px):
+    try:
+        cfg = PointerChaseConfig(grid=3, cell_px=cell_px)
+    except ValueError:
+        return                                          # rejected by validation: also a fix
+    enc = FrozenPatchEncoder(cfg)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        p = make_puzzle(cfg, rng)
+        torch.testing.assert_close(read_out(enc, enc(render(cfg, p, highlight=tuple(p.start)))),
+                                   raw_features(cfg, p, tuple(p.start)), rtol=0, atol=1e-4)
+
+
+def test_the_encoder_rejects_an_image_of_another_size(task):
+    with pytest.raises(ValueError, match=r"image must be \(18, 18, 3\), got \(12, 18, 3\)"):
+        task.encoder(np.zeros((12, 18, 3), dtype=np.uint8))
+
+
+# --- configuration ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kw,match", [
+    (dict(grid=1), "grid must be in 2..9, got 1"),
+    (dict(grid=10, cell_px=10), "grid must be in 2..9, got 10"),
+    (dict(n_colours=1), "n_colours must be in 2..8, got 1"),
+    (dict(n_colours=9), "n_colours must be in 2..8, got 9"),
+    (dict(grid=5, cell_px=4), r"cell_px=4 must be >= max\(grid, 3\)"),
+    (dict(cell_px=2), r"cell_px=2 must be >= max\(grid, 3\)"),
+    (dict(min_hops=4, max_hops=3), "need 1 <= min_hops <= max_hops, got 4, 3"),
+    (dict(min_hops=0), "need 1 <= min_hops <= max_hops, got 0"),
+])
+def test_config_validation(kw, match):
+    with pytest.raises(ValueError, match=match):
+        PointerChaseConfig(**kw)
+
+
+def test_feature_dim_must_hold_a_cells_features():
+    with pytest.raises(ValueError, match="feature_dim=20 is smaller than the 25 features of a cell"):
+        PointerChase(PointerChaseConfig(feature_dim=20))     # 6 colours + 2 * 9 cells + lit
+
+
+def test_get_task_passes_the_config_and_names_unknown_tasks():
+    t = get_task("pointer-chase", grid=4, max_hops=3)
+    assert (t.cfg.grid, t.cfg.max_hops, t.name) == (4, 3, "pointer-chase")
+    assert t.feature_dims == {"image": t.cfg.feature_dim}
+    assert all(w in t.vocab.stoi for w in t.cfg.words)
+    with pytest.raises(ValueError, match="unknown task 'maze'; known: pointer-chase, tabletop"):
+        get_task("maze")
