@@ -2,10 +2,12 @@
 
     python benchmarks/control_rate.py [--reps 3] [--decisions 160]
 
-Times :func:`unildr_lab.tasks.tabletop.rollout.control_rate` (the paper's protocol: observation
-encoding, reasoning updates and action prediction are timed; rendering, point-cloud sampling
-and simulator stepping are not) for randomly initialised models of the tabletop preset: the
-latent policy (``unildr``) with one reasoning chain every 4 decisions, and ``direct``.
+Follows :func:`unildr_lab.tasks.tabletop.rollout.control_rate` (the paper's protocol: one
+environment, batch 1; observation encoding, reasoning updates and action prediction, i.e.
+:meth:`Policy.act`, are timed; rendering, point-cloud sampling and simulator stepping are not),
+timed with the benchmarks' clock (thread CPU time, see ``timing.py``), for randomly
+initialised models of the tabletop preset: the latent policy (``unildr``) with one reasoning
+chain every 4 decisions, and ``direct``.
 
 Speed does not depend on the weights, except through the chain length K that the stop head
 chooses. A trained policy generates the task's three blocks (image, point cloud, state) at
@@ -20,12 +22,14 @@ import argparse
 import statistics
 
 import torch
-from timing import single_thread
+from timing import clock, single_thread
 
 from unildr_lab import UniLaDiR
 from unildr_lab.runs import model_config
 from unildr_lab.tasks import get_task
-from unildr_lab.tasks.tabletop.rollout import control_rate
+from unildr_lab.tasks.tabletop.families import instruction, success
+from unildr_lab.tasks.tabletop.rollout import Policy
+from unildr_lab.tasks.tabletop.sim import TabletopEnv
 
 
 def make_policy_model(task, variant: str, blocks: int | None = None, seed: int = 0) -> UniLaDiR:
@@ -41,6 +45,29 @@ def make_policy_model(task, variant: str, blocks: int | None = None, seed: int =
     return model
 
 
+def control_rate(model, task, seed: int, warmup: int, decisions: int, reason_every: int) -> float:
+    """Decisions per second of ``Policy.act`` over ``decisions`` decisions after ``warmup`` untimed
+    ones, one held-out scene after another (the loop of ``rollout.control_rate``)."""
+    model.eval()
+    policy = Policy(model, task, "intact", reason_every, torch.Generator().manual_seed(seed), seed)
+    seeds, fams = task.eval_episodes(64, seed)
+    ep, env, scene, steps, timed = -1, TabletopEnv(task.sim_config), None, 0, 0.0
+    for i in range(warmup + decisions):
+        if scene is None or success(scene) or steps >= task.max_steps(fams[ep % len(fams)]):
+            ep += 1
+            scene, steps = env.reset(seeds[ep % len(seeds)], fams[ep % len(fams)]), 0
+            policy.reset()
+        obs = task.observe(scene, seeds[ep % len(seeds)], full=policy.needs_observation)
+        text = instruction(scene)
+        t0 = clock()
+        action = policy.act([obs], [text])
+        if i >= warmup:
+            timed += clock() - t0
+        scene = env.step(action[0])
+        steps += 1
+    return decisions / timed
+
+
 def measure(reps: int = 3, decisions: int = 160, warmup: int = 20, reason_every: int = 4) -> dict:
     """Median decisions per second over ``reps`` runs of :func:`control_rate` per policy (each run
     after its own warm-up decisions; the policies take turns, so machine noise hits them alike)."""
@@ -51,8 +78,7 @@ def measure(reps: int = 3, decisions: int = 160, warmup: int = 20, reason_every:
     rates: dict = {name: [] for name in models}
     for r in range(reps):
         for name, model in models.items():
-            rates[name].append(control_rate(model, task, seed=r, warmup=warmup, decisions=decisions,
-                                            reason_every=reason_every).decisions_per_second)
+            rates[name].append(control_rate(model, task, r, warmup, decisions, reason_every))
     direct = statistics.median(rates.pop("direct"))
     rows = [{"K": K, "latent_dps": statistics.median(v), "direct_dps": direct,
              "ratio": statistics.median(v) / direct} for K, v in rates.items()]

@@ -4,8 +4,9 @@ only the noisy block's Q tokens instead of the whole sequence.
     python benchmarks/generation_cache.py [--blocks 1 2 4 8] [--steps 10] [--reps 5]
 
 Prints the median seconds of generating K blocks (10 Euler steps each) with and without the
-cache, and their ratio, on a randomly initialised pointer-chase-sized model (the speed does
-not depend on the weights). The same measurement is part of ``benchmarks/run.py``.
+cache, their ratio, and the ratio of their matmul FLOPs, on a randomly initialised
+pointer-chase-sized model (the speed does not depend on the weights); x is 24 tokens.
+The same measurement is part of ``benchmarks/run.py``.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 
 import torch
+from flops import count_flops
 from timing import paired_medians, single_thread
 
 from unildr_lab import UniLaDiR, UniLaDiRConfig
@@ -42,8 +44,11 @@ def measure(blocks=(1, 2, 4, 8), steps: int = 10, reps: int = 5, batch: int = 1,
     for K in blocks:
         t = paired_medians({"cached": generation(model, exs, K, steps, True),
                             "uncached": generation(model, exs, K, steps, False)}, reps)
+        fc = count_flops(generation(model, exs, K, steps, True))
+        fu = count_flops(generation(model, exs, K, steps, False))
         rows.append({"K": K, "batch": batch, "cached_s": t["cached"], "uncached_s": t["uncached"],
-                     "speedup": t["uncached"] / t["cached"]})
+                     "speedup": t["uncached"] / t["cached"], "cached_gflop": fc / 1e9,
+                     "uncached_gflop": fu / 1e9, "flop_ratio": fu / fc})
     return rows
 
 
@@ -55,9 +60,10 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=1)
     args = ap.parse_args()
     single_thread()
-    print(f"{'K':>3} {'cached s':>10} {'uncached s':>11} {'speed-up':>9}")
+    print(f"{'K':>3} {'cached s':>10} {'uncached s':>11} {'speed-up':>9} {'FLOP ratio':>11}")
     for r in measure(args.blocks, args.steps, args.reps, args.batch):
-        print(f"{r['K']:>3} {r['cached_s']:>10.4f} {r['uncached_s']:>11.4f} {r['speedup']:>8.2f}x")
+        print(f"{r['K']:>3} {r['cached_s']:>10.4f} {r['uncached_s']:>11.4f} {r['speedup']:>8.2f}x "
+              f"{r['flop_ratio']:>10.2f}x")
 
 
 if __name__ == "__main__":

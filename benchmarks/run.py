@@ -10,7 +10,8 @@
 5. growth of the packed-step time as K and the input length double (training_step.py)
 
 Every figure is a median over repetitions after warm-up; the two sides of a ratio are timed
-in turns. Everything runs on ONE CPU thread (``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``).
+in turns. Everything runs on ONE CPU thread (``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``)
+and is timed in CPU seconds of that thread (``timing.clock``; see ``timing.py`` for why).
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ def run(quick: bool = False, log=print) -> dict:
     t0 = time.perf_counter()
     res: dict = {"meta": {"threads": torch.get_num_threads(), "torch": torch.__version__,
                           "cpu": cpu_name(), "quick": quick,
+                          "clock": "thread CPU time (time.thread_time)",
                           "date": time.strftime("%Y-%m-%d %H:%M")}}
     log("1/5 packed training step vs per-stream loop")
     res["training_step"] = [row for B in p["train_batches"]
@@ -113,10 +115,11 @@ def table(res: dict) -> str:
         out.append(f"| {r['batch']} | {r['K']} | {r['x_len']} | {r['packed_s']:.4f} | {r['loop_s']:.4f} "
                    f"| **{r['speedup']:.2f}x** | {r['flop_ratio']:.2f}x |")
     out += ["", "**2. Cached vs uncached block generation** (10 Euler steps per block, no decoding)", "",
-            "| batch | K | cached s | uncached s | speed-up |", "|---|---|---|---|---|"]
+            "| batch | K | cached s | uncached s | speed-up | matmul FLOP ratio |",
+            "|---|---|---|---|---|---|"]
     for r in res["generation_cache"]:
         out.append(f"| {r['batch']} | {r['K']} | {r['cached_s']:.4f} | {r['uncached_s']:.4f} "
-                   f"| **{r['speedup']:.2f}x** |")
+                   f"| **{r['speedup']:.2f}x** | {r['flop_ratio']:.2f}x |")
     cr = res["control_rate"]
     out += ["", f"**3. Latent vs direct tabletop policy** (batch 1, one chain every {cr['reason_every']} "
             f"decisions, {cr['decisions']} timed decisions per run)", "",
@@ -140,8 +143,8 @@ def table(res: dict) -> str:
             f"| {', '.join(f'{s:.3f}' for s in xl['seconds'])} | **{xl['exponent']:.2f}** |"]
     out += ["", "Targets: " + ", ".join(f"{k} = {v}" for k, v in res["checks"].items())]
     m = res["meta"]
-    out += ["", f"torch {m['torch']}, {m['threads']} thread, {m['cpu']}, {m['date']}, "
-            f"{m['seconds']:.0f} s{' (quick)' if m['quick'] else ''}"]
+    out += ["", f"torch {m['torch']}, {m['threads']} thread, {m['cpu']}, times in {m['clock']}, "
+            f"{m['date']}, {m['seconds']:.0f} s wall{' (quick)' if m['quick'] else ''}"]
     return "\n".join(out)
 
 

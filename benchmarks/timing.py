@@ -1,4 +1,12 @@
-"""Timing helpers shared by the benchmarks: one thread, medians after warm-up, log-log slopes."""
+"""Timing helpers shared by the benchmarks: one thread, medians after warm-up, log-log slopes.
+
+Times are CPU seconds of the benchmark's thread (:data:`clock`, ``time.thread_time``), not wall
+seconds. The work is single-threaded and compute-bound, so on an idle machine the two agree; on
+a shared one (this kit's 2-core machine runs other people's jobs) the scheduler takes the core
+away for stretches that wall time counts and CPU time does not: a 512 x 512 matmul loop took
+0.27 s of wall time for 0.09 s of CPU time there, and wall-clock ratios swung by 30 % between
+runs.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +17,8 @@ import time
 from collections.abc import Callable
 
 import torch
+
+clock = time.thread_time
 
 
 def single_thread() -> None:
@@ -23,9 +33,9 @@ def median_seconds(fn: Callable[[], object], reps: int, warmup: int = 1) -> floa
         fn()
     times = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return statistics.median(times)
 
 
@@ -38,9 +48,9 @@ def paired_medians(fns: dict[str, Callable[[], object]], reps: int, warmup: int 
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(reps):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            times[name].append(time.perf_counter() - t0)
+            times[name].append(clock() - t0)
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 

@@ -21,14 +21,12 @@ from __future__ import annotations
 import argparse
 
 import torch
+from flops import count_flops
 from timing import loglog_slope, median_seconds, paired_medians, single_thread
-from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 from unildr_lab import UniLaDiR, UniLaDiRConfig
 from unildr_lab.chain import Example, Piece, Step
 from unildr_lab.reference import reference_loss
-
-aten = torch.ops.aten
 
 
 def make_model(seed: int = 0, max_blocks: int = 16) -> UniLaDiR:
@@ -63,26 +61,9 @@ def training_step(model: UniLaDiR, examples: list[Example], loss_fn=packed_loss)
     loss_fn(model, examples).total.backward()
 
 
-def _cpu_sdpa(query_shape, key_shape, value_shape, *args, out_shape=None, **kw) -> int:
-    return sdpa_flop_count(query_shape, key_shape, value_shape)
-
-
-def _cpu_sdpa_backward(grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None,
-                       **kw) -> int:
-    return sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
-
-
-# the CPU flash-attention kernels are not in torch's table; count them like the other SDPA kernels
-CPU_ATTENTION = {aten._scaled_dot_product_flash_attention_for_cpu: _cpu_sdpa,
-                 aten._scaled_dot_product_flash_attention_for_cpu_backward: _cpu_sdpa_backward}
-
-
 def step_flops(model: UniLaDiR, examples: list[Example], loss_fn=packed_loss) -> int:
     """Matmul FLOPs (linear layers and attention, forward + backward) of one training step."""
-    counter = FlopCounterMode(display=False, custom_mapping=CPU_ATTENTION)
-    with counter:
-        training_step(model, examples, loss_fn)
-    return counter.get_total_flops()
+    return count_flops(lambda: training_step(model, examples, loss_fn))
 
 
 def packed_vs_loop(blocks=(2, 4, 8), batch: int = 16, reps: int = 5, x_len: int = 24) -> list[dict]:
