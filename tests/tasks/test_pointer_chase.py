@@ -230,20 +230,11 @@ def test_the_read_out_is_exact_on_other_grids(grid, cell_px):
                                        raw_features(cfg, p, hl), rtol=0, atol=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: cell_px 3-4 passes validation, but the highlight's two "
-                   "white rows overwrite the pointer / background rows the encoder reads")
 @pytest.mark.parametrize("cell_px", [3, 4])
-def test_every_accepted_cell_size_reads_out_exactly(cell_px):
-    try:
-        cfg = PointerChaseConfig(grid=3, cell_px=cell_px)
-    except ValueError:
-        return                                          # rejected by validation: also a fix
-    enc = FrozenPatchEncoder(cfg)
-    rng = np.random.default_rng(0)
-    for _ in range(10):
-        p = make_puzzle(cfg, rng)
-        torch.testing.assert_close(read_out(enc, enc(render(cfg, p, highlight=tuple(p.start)))),
-                                   raw_features(cfg, p, tuple(p.start)), rtol=0, atol=1e-4)
+def test_cell_sizes_too_small_for_the_highlight_are_refused(cell_px):
+    # at 3-4 pixels the highlight's two white rows would overwrite rows the encoder reads
+    with pytest.raises(ValueError, match=rf"cell_px={cell_px} must be >= max\(grid, 5\)"):
+        PointerChaseConfig(grid=3, cell_px=cell_px)
 
 
 def test_the_encoder_rejects_an_image_of_another_size(task):
@@ -258,8 +249,8 @@ def test_the_encoder_rejects_an_image_of_another_size(task):
     (dict(grid=10, cell_px=10), "grid must be in 2..9, got 10"),
     (dict(n_colours=1), "n_colours must be in 2..8, got 1"),
     (dict(n_colours=9), "n_colours must be in 2..8, got 9"),
-    (dict(grid=5, cell_px=4), r"cell_px=4 must be >= max\(grid, 3\)"),
-    (dict(cell_px=2), r"cell_px=2 must be >= max\(grid, 3\)"),
+    (dict(grid=6, cell_px=5), r"cell_px=5 must be >= max\(grid, 5\)"),
+    (dict(cell_px=2), r"cell_px=2 must be >= max\(grid, 5\)"),
     (dict(min_hops=4, max_hops=3), "need 1 <= min_hops <= max_hops, got 4, 3"),
     (dict(min_hops=0), "need 1 <= min_hops <= max_hops, got 0"),
 ])

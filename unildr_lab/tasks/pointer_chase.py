@@ -6,17 +6,18 @@ target's row, in its second pixel row a white pixel at the column of the target'
 The question gives a start cell and a hop count h; the answer is the colour of the cell
 reached after following h pointers. ::
 
-    x  = [image patches (G*G, F); "start r1c2 hops h"]
-    s_i = the cell after i hops, alternately as text ("at r0c3") and as an image
-          (the grid with that cell highlighted: its bottom two pixel rows white)
-    y  = "X" (the colour after h hops)
+    x   = [image patches (G*G, F); "start r1c2 hops h"]
+    s_0 = the start cell, s_i = the cell after i hops (h + 1 steps), alternately
+          text  ("at r1c2 red to r0c1": the cell, its colour, where its pointer goes) and
+          image (the grid with that cell highlighted: every other cell greyed out)
+    y   = "X" (the colour after h hops)
 
-A chain of h steps, one per hop, is what the latent reasoner generates; a ``direct`` model
-must do all h hops inside its layers, which is what makes the chain *needed* at larger h.
+Each step holds what the next one needs (where the pointer goes), so one step of the
+chain is one look-up in the grid; a ``direct`` model must chain all h look-ups inside its
+layers, which is what makes the chain *needed* at larger h.
 
-Images are encoded by :class:`FrozenPatchEncoder`: not trained, a fixed seeded random
-projection of each cell's pixels plus a fixed sinusoidal code of the cell's (row, col),
-i.e. a frozen patch embedding; the same seed always gives the same encoder.
+Images are encoded by :class:`FrozenPatchEncoder`, which is not trained (see its docstring);
+the same ``encoder_seed`` always gives the same encoder.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from ..chain import Example, Piece, Step
 from ..vocab import Vocab
 
 TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
+DIM = 60                                    # grey level of a cell that is not highlighted
 
 PALETTE = {
     "red": (220, 40, 40), "green": (40, 180, 60), "blue": (40, 80, 220),
@@ -44,7 +46,7 @@ PALETTE = {
 class PointerChaseConfig:
     grid: int = 3                 # G: the grid is G x G cells
     n_colours: int = 6
-    cell_px: int = 6              # P: each cell is P x P pixels (P >= max(G, 3))
+    cell_px: int = 6              # P: each cell is P x P pixels (P >= max(G, 5))
     min_hops: int = 1
     max_hops: int = 6
     feature_dim: int = 48         # F of an image patch token
@@ -55,8 +57,8 @@ class PointerChaseConfig:
             raise ValueError(f"grid must be in 2..9, got {self.grid}")
         if not 2 <= self.n_colours <= len(PALETTE):
             raise ValueError(f"n_colours must be in 2..{len(PALETTE)}, got {self.n_colours}")
-        if self.cell_px < max(self.grid, 3):
-            raise ValueError(f"cell_px={self.cell_px} must be >= max(grid, 3) to draw pointers")
+        if self.cell_px < max(self.grid, 5):   # 2 pointer rows, a background row, 2 highlight rows
+            raise ValueError(f"cell_px={self.cell_px} must be >= max(grid, 5) to draw pointers")
         if not 1 <= self.min_hops <= self.max_hops:
             raise ValueError(f"need 1 <= min_hops <= max_hops, got {self.min_hops}, {self.max_hops}")
 
@@ -68,7 +70,7 @@ class PointerChaseConfig:
     def words(self) -> list[str]:
         cells = [cell_word(r, c) for r in range(self.grid) for c in range(self.grid)]
         hops = [str(h) for h in range(1, self.max_hops + 1)]
-        return ["start", "hops", "at", *cells, *hops, *self.colours]
+        return ["start", "hops", "at", "to", *cells, *hops, *self.colours]
 
 
 def cell_word(r: int, c: int) -> str:
@@ -84,6 +86,10 @@ class Puzzle:
     pointers: np.ndarray
     start: tuple[int, int]
     hops: int
+
+    def cells(self) -> list[tuple[int, int]]:
+        """The start cell, then the cells after 1..h hops: the h + 1 teacher steps."""
+        return [tuple(self.start), *self.path()]
 
     def path(self) -> list[tuple[int, int]]:
         """Cells after 1..h hops."""
@@ -118,6 +124,9 @@ def render(cfg: PointerChaseConfig, puzzle: Puzzle, highlight: tuple[int, int] |
     cells[rows, cols, 0, puzzle.pointers[..., 0]] = 255                         # target row
     cells[rows, cols, 1, puzzle.pointers[..., 1]] = 255                         # target col
     if highlight is not None:
+        keep = cells[highlight].copy()     # every other cell greyed out, its pointer hidden
+        cells[:] = DIM
+        cells[highlight] = keep
         cells[highlight[0], highlight[1], P - 2:, :] = 255
     return cells.transpose(0, 2, 1, 3, 4).reshape(G * P, G * P, 3)
 
@@ -160,13 +169,16 @@ class FrozenPatchEncoder:
         cells = torch.from_numpy(np.ascontiguousarray(image)).float()
         cells = cells.reshape(G, P, G, P, 3).permute(0, 2, 1, 3, 4).reshape(G * G, P, P, 3)
         bg = cells[:, 2, -3]                                                      # a background pixel
+        dim = (bg == DIM).all(-1, keepdim=True)                                   # (G*G, 1) greyed out
         colour = torch.cdist(bg, self.palette).argmin(-1)                         # (G*G,)
         white = (cells == 255).all(-1)                                            # (G*G, P, P)
-        target = torch.stack((white[:, 0, :G].float().argmax(-1), white[:, 1, :G].float().argmax(-1)), -1)
+        target = torch.stack((white[:, 0, :G].float().argmax(-1),
+                              white[:, 1, :G].float().argmax(-1)), -1)                   # (G*G, 2)
         own = torch.stack(torch.meshgrid(torch.arange(G), torch.arange(G), indexing="ij"), -1).reshape(-1, 2)
         lit = white[:, -1, :].all(-1).float()[:, None]                            # highlighted?
-        feats = torch.cat((torch.nn.functional.one_hot(colour, self.cfg.n_colours).float(),
-                           self.code(target), self.code(own), lit), dim=-1)       # (G*G, raw)
+        seen = (~dim).float()                                                     # a dimmed cell shows nothing
+        feats = torch.cat((torch.nn.functional.one_hot(colour, self.cfg.n_colours).float() * seen,
+                           self.code(target) * seen, self.code(own), lit), dim=-1)  # (G*G, raw)
         return feats @ self.rotation
 
 
@@ -190,10 +202,12 @@ class PointerChase:
         x = [Piece("image", self.encoder(render(cfg, puzzle))),
              Piece("text", v.encode(f"start {cell_word(r0, c0)} hops {puzzle.hops}"))]
         steps = []
-        for i, (r, c) in enumerate(puzzle.path(), start=1):
-            if i % 2 == 1:
-                steps.append(Step("text", v.encode(f"at {cell_word(r, c)}")))
-            else:
+        for i, (r, c) in enumerate(puzzle.cells()):
+            if i % 2 == 0:    # "at r1c2 red to r0c1": where we are, its colour, where it points
+                tr, tc = (int(u) for u in puzzle.pointers[r, c])
+                colour = cfg.colours[puzzle.colours[r, c]]
+                steps.append(Step("text", v.encode(f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}")))
+            else:             # the same, as the grid with that cell highlighted
                 steps.append(Step("image", self.encoder(render(cfg, puzzle, highlight=(r, c)))))
         r, c = puzzle.path()[-1]
         answer = cfg.colours[puzzle.colours[r, c]]
