@@ -3,7 +3,7 @@ PY      := .venv/bin/python
 STAMP   := .venv/.env-stamp
 export UNILDR_FAST ?= 0
 
-.PHONY: setup lab test lint
+.PHONY: setup lab test lint reproduce reproduce-quick
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
@@ -24,3 +24,10 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
+
+## Every ablation and the intervention table, 3 seeds (resumable): figures/results.*, RESULTS.md
+reproduce: $(STAMP)
+	$(PY) -m unildr_lab reproduce --jobs 2
+
+reproduce-quick: $(STAMP)
+	$(PY) -m unildr_lab reproduce --quick --jobs 2 --runs runs/reproduce-quick --out runs/reproduce-quick/figures

@@ -55,6 +55,26 @@ def _cmd_variants(args) -> int:
     return 0
 
 
+def _cmd_reproduce(args) -> int:
+    from dataclasses import replace
+
+    from .reproduce import FULL, QUICK, reproduce
+
+    plan = QUICK if args.quick else FULL
+    if args.tasks:
+        plan = replace(plan, tasks=tuple(args.tasks))
+    if args.analyses:
+        plan = replace(plan, analyses=tuple(args.analyses))
+    if args.seeds:
+        plan = replace(plan, seeds=tuple(args.seeds))
+    cmd = "unildr-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["reproduce"] else "unildr-lab reproduce"
+    res = reproduce(plan, Path(args.runs), Path(args.out), jobs=args.jobs, progress=not args.quiet,
+                    command=cmd)
+    print(f"reproduce: {len(res['rows'])} rows in {res['meta']['wall_seconds']:.0f} s -> "
+          f"{args.out}/results.json, results.csv, RESULTS.md")
+    return 0
+
+
 def _count(minimum: int):
     """An argparse type: an integer >= ``minimum`` (so '--n 0' is an error, not a crash)."""
     def parse(text: str) -> int:
@@ -100,6 +120,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", default=None, help="write the results to this JSON file")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_evaluate)
+
+    from .reproduce import ANALYSES, TASKS
+
+    r = sub.add_parser("reproduce", help="train and evaluate every ablation, 3 seeds; write figures/")
+    r.add_argument("--quick", action="store_true", help="a small version: 1 seed, short training")
+    r.add_argument("--jobs", type=_count(1), default=1, help="runs trained in parallel processes")
+    r.add_argument("--tasks", nargs="+", choices=TASKS, default=None)
+    r.add_argument("--analyses", nargs="+", choices=list(ANALYSES), default=None)
+    r.add_argument("--seeds", nargs="+", type=int, default=None)
+    r.add_argument("--runs", default="runs/reproduce", help="folder of the run checkpoints (resumable)")
+    r.add_argument("--out", default="figures", help="folder of results.* , RESULTS.md and the figures")
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=_cmd_reproduce)
 
     v = sub.add_parser("variants", help="list the named variants (ablation presets)")
     v.set_defaults(func=_cmd_variants)

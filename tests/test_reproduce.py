@@ -1,0 +1,100 @@
+"""A miniature ``reproduce``: two variants of pointer-chase, tiny model, a few steps, two seeds."""
+
+import csv
+import json
+
+import pytest
+
+from unildr_lab import cli
+from unildr_lab.reproduce import (ANALYSES, COLUMNS, FULL, QUICK, Plan, canonical, reproduce, summarise,
+                                  verdict)
+from unildr_lab.variants import INTERVENTIONS, VARIANTS
+
+TINY = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2)
+PLAN = Plan(tasks=("pointer-chase",), seeds=(0, 1), analyses=("baseline",), steps={"pointer-chase": 3},
+            eval_n={"pointer-chase": 6}, model_overrides={"pointer-chase": TINY},
+            train_overrides={"pointer-chase": {"batch_size": 4}})
+
+
+@pytest.fixture(scope="module")
+def done(tmp_path_factory):
+    root = tmp_path_factory.mktemp("repro")
+    res = reproduce(PLAN, root / "runs", root / "figures", progress=False)
+    return root, res
+
+
+def test_files_and_columns(done):
+    root, res = done
+    fig = root / "figures"
+    for name in ("results.csv", "results.json", "RESULTS.md", "baseline.png", "interventions.png"):
+        assert (fig / name).stat().st_size > 0, name
+    with open(fig / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == COLUMNS
+    # direct: intact only; unildr: every intervention; two seeds each
+    assert len(rows) == 2 * 1 + 2 * len(INTERVENTIONS)
+    assert {(r["variant"], r["intervention"]) for r in rows} == (
+        {("direct", "intact")} | {("unildr", iv) for iv in INTERVENTIONS})
+    for r in rows:
+        assert r["metric"] == "accuracy" and 0 <= float(r["value"]) <= 1 and r["n"] == "6"
+        assert int(r["eval_seed"]) == 10_000 + int(r["train_seed"])
+        assert r["commit"]
+    stored = json.loads((fig / "results.json").read_text())
+    assert stored["columns"] == list(COLUMNS) and len(stored["rows"]) == len(rows)
+    assert stored["meta"]["plan"]["seeds"] == [0, 1] and stored["meta"]["wall_seconds"] > 0
+    assert all("detail" in r for r in stored["rows"])
+
+
+def test_results_md_numbers_come_from_results_json(done):
+    root, _ = done
+    fig = root / "figures"
+    stored = json.loads((fig / "results.json").read_text())
+    md = (fig / "RESULTS.md").read_text()
+    s = summarise(stored["rows"], "pointer-chase", "unildr")
+    assert f"{s['mean']:.3f} ± {s['std']:.3f}" in md
+    assert stored["meta"]["commit"] in md and "unildr-lab reproduce" in md
+    # edit results.json and re-render: RESULTS.md follows the file, not the run
+    from unildr_lab.reproduce import results_markdown
+    for r in stored["rows"]:
+        if r["variant"] == "direct":
+            r["value"] = 0.123
+    assert "0.123 ± 0.000" in results_markdown(stored["rows"], stored["meta"])
+
+
+def test_finished_runs_are_not_redone(done, monkeypatch):
+    root, res = done
+    import unildr_lab.runs as runs
+
+    def boom(*a, **k):
+        raise AssertionError("a finished run was trained again")
+    monkeypatch.setattr(runs, "train", boom)
+    again = reproduce(PLAN, root / "runs", root / "figures2", progress=False)
+    assert [r["value"] for r in again["rows"]] == [r["value"] for r in res["rows"]]
+
+
+def test_aliases_share_one_run():
+    assert canonical("cont-unified") == canonical("joint") == canonical("flow") == "unildr"
+    assert canonical("separate") == "cont-separate"
+    assert canonical("l2") == "l2"
+
+
+def test_every_variant_is_in_an_analysis_and_plans_cover_both_toys():
+    used = {v for a in ANALYSES.values() for v in a["variants"]}
+    assert used | {"unildr"} >= set(VARIANTS) - {"unildr"}
+    assert FULL.seeds == (0, 1, 2) and set(FULL.tasks) == set(QUICK.tasks) == {"pointer-chase", "tabletop"}
+    assert "unify-image-state" in FULL.variants("tabletop")
+    assert "unify-image-state" not in FULL.variants("pointer-chase")
+
+
+def test_verdict():
+    a, b = {"mean": 0.8, "std": 0.05}, {"mean": 0.6, "std": 0.05}
+    assert verdict(a, b).startswith("agrees")
+    assert verdict(b, a).startswith("does not agree")
+    assert verdict({"mean": 0.62, "std": 0.05}, b).startswith("same direction")
+    assert verdict(None, b) == "—"
+
+
+def test_cli_reproduce_rejects_unknown_analysis(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["reproduce", "--analyses", "nope"])
+    assert "invalid choice" in capsys.readouterr().err
