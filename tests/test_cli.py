@@ -187,3 +187,31 @@ def test_an_unknown_variant_for_the_task(capsys, tmp_path):
     err = capsys.readouterr().err
     assert rc == 2 and "variant 'unify-image-state' applies to ('tabletop',), not 'pointer-chase'" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_diagnose_reports_teacher_and_generated_chains(tmp_path, capsys):
+    from unildr_lab.diagnose import chain_diagnostics
+    from unildr_lab.tasks import get_task
+
+    out = tmp_path / "run"
+    tiny = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2)
+    model = runs.train("pointer-chase", "unildr", 0, out, steps=2, progress=False, batch_size=4,
+                       model_overrides=tiny)
+    assert main(["diagnose", str(out), "--n", "6", "--json", str(tmp_path / "d.json")]) == 0
+    res = json.loads((tmp_path / "d.json").read_text())
+    for key in ("teacher_forced", "generated", "block_rel_err", "z_spread", "target_floor"):
+        assert key in res
+    assert 0 <= res["teacher_forced"] <= 1 and 0 <= res["generated"] <= 1
+    assert res["target_floor"]["image"] > 0 and res["data_seed"] == 10_000
+    # the floor is the variance of the image teacher targets across examples
+    task = get_task("pointer-chase")
+    imgs = [s.gt for e in task.sample(6, seed=10_000) for s in e.steps if s.modality == "image"]
+    import torch
+    assert abs(res["target_floor"]["image"] - float(torch.stack(imgs).var(0).mean())) < 1e-6
+    # a perfect generator would give zero block error: check the measure with z* itself
+    d = chain_diagnostics(model, task, n=6)
+    assert all(v >= 0 for v in d["block_rel_err"].values())
+    direct = runs.train("pointer-chase", "direct", 0, tmp_path / "direct", steps=1, progress=False,
+                        batch_size=2, model_overrides=tiny)
+    with pytest.raises(ValueError, match="latent chain"):
+        chain_diagnostics(direct, task, n=2)

@@ -6,8 +6,17 @@ import json
 import pytest
 
 from unildr_lab import cli
-from unildr_lab.reproduce import (ANALYSES, COLUMNS, FULL, QUICK, Plan, canonical, reproduce, summarise,
-                                  verdict)
+from unildr_lab.reproduce import (
+    ANALYSES,
+    COLUMNS,
+    FULL,
+    QUICK,
+    Plan,
+    canonical,
+    reproduce,
+    summarise,
+    verdict,
+)
 from unildr_lab.variants import INTERVENTIONS, VARIANTS
 
 TINY = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2)

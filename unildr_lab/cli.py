@@ -47,6 +47,21 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_diagnose(args) -> int:
+    from .checkpoint import write_json
+    from .diagnose import chain_diagnostics
+    from .runs import load_run
+
+    model, task, cfg_json = load_run(Path(args.checkpoint))
+    data_seed = args.data_seed if args.data_seed is not None else 10_000 + int(cfg_json.get("seed", 0))
+    res = chain_diagnostics(model, task, n=args.n, data_seed=data_seed)
+    res = {"checkpoint": str(args.checkpoint), **res}
+    print(json.dumps(res, indent=2))
+    if args.json:
+        write_json(Path(args.json), res)
+    return 0
+
+
 def _cmd_variants(args) -> int:
     from .variants import VARIANTS
 
@@ -120,6 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", default=None, help="write the results to this JSON file")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_evaluate)
+
+    d = sub.add_parser("diagnose", help="teacher vs generated chain, block by block (text tasks)")
+    d.add_argument("checkpoint")
+    d.add_argument("--data-seed", type=int, default=None, help="default 10000 + train seed")
+    d.add_argument("--n", type=_count(1), default=200)
+    d.add_argument("--json", default=None)
+    d.set_defaults(func=_cmd_diagnose)
 
     from .reproduce import ANALYSES, TASKS
 

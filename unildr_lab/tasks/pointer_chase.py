@@ -176,7 +176,7 @@ class FrozenPatchEncoder:
                               white[:, 1, :G].float().argmax(-1)), -1)                   # (G*G, 2)
         own = torch.stack(torch.meshgrid(torch.arange(G), torch.arange(G), indexing="ij"), -1).reshape(-1, 2)
         lit = white[:, -1, :].all(-1).float()[:, None]                            # highlighted?
-        seen = (~dim).float()                                                     # a dimmed cell shows nothing
+        seen = (~dim).float()                                     # a dimmed cell shows nothing
         feats = torch.cat((torch.nn.functional.one_hot(colour, self.cfg.n_colours).float() * seen,
                            self.code(target) * seen, self.code(own), lit), dim=-1)  # (G*G, raw)
         return feats @ self.rotation
