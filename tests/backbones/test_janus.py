@@ -437,3 +437,21 @@ def test_unildr_action_output_with_mot_on_janus_tiny():
     b = model.generate(data, generator=torch.Generator().manual_seed(4), use_cache=False, **kw)
     assert a.actions.shape == (3, 3, 7) and torch.isfinite(a.actions).all()
     torch.testing.assert_close(a.actions, b.actions, rtol=0, atol=1e-5)
+
+
+def test_a_local_checkpoint_loads_from_safetensors_only(tmp_path):
+    from transformers import JanusForConditionalGeneration
+
+    from unildr_lab.backbones.janus import load_janus
+
+    torch.manual_seed(0)
+    src = JanusForConditionalGeneration._from_config(tiny_janus_config(32, 1, 4, 64, 64))
+    src.save_pretrained(tmp_path / "st", safe_serialization=True)
+    got = load_janus(tmp_path / "st", dtype=torch.float32)
+    name = "model.language_model.layers.0.self_attn.q_proj.weight"
+    assert torch.equal(got.state_dict()[name], src.state_dict()[name])
+    (tmp_path / "bin").mkdir()                                          # a pickled pytorch_model.bin only
+    (tmp_path / "bin" / "config.json").write_text((tmp_path / "st" / "config.json").read_text())
+    torch.save(src.state_dict(), tmp_path / "bin" / "pytorch_model.bin")
+    with pytest.raises(BackboneError, match="could not load Janus weights"):
+        load_janus(tmp_path / "bin")

@@ -256,7 +256,8 @@ def load_janus(path: str | os.PathLike, attn_implementation: str = "sdpa",
     _read_janus_config(path)
     try:
         return JanusForConditionalGeneration.from_pretrained(
-            str(path), local_files_only=True, attn_implementation=attn_implementation, dtype=dtype)
+            str(path), local_files_only=True, use_safetensors=True,     # never a pickled .bin
+            attn_implementation=attn_implementation, dtype=dtype)
     except OSError as err:
         raise BackboneError(f"could not load Janus weights from {str(path)!r}: {err}") from None
 
