@@ -32,7 +32,12 @@ def test_mask_view_diffusion_reads():
     assert mask[2, :2].all() and mask[3, :2].all() and not mask[3, 2]      # z* never reads z^t
 
 
-def test_intervention_view_pairs_conditions(pc_model, pc_task):
+def test_intervention_view_pairs_conditions(make_model, pc_task):
+    def first_k(model):
+        g = model.generate(pc_task.sample(4, seed=3), generator=torch.Generator().manual_seed(3))
+        return int(g.n_blocks[0])
+    # a random model whose untrained stop head does start a chain on example 0
+    pc_model = next(m for m in (make_model(pc_task, seed=s) for s in range(20)) if first_k(m) > 0)
     intact = intervention_view(pc_model, pc_task, index=0, kind="intact", n=4, data_seed=3)
     zeroed = intervention_view(pc_model, pc_task, index=0, kind="zeroed", n=4, data_seed=3)
     ex = pc_task.sample(4, seed=3)[0]

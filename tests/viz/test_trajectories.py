@@ -68,9 +68,9 @@ def test_generated_prefix_and_errors(pc_model, pc_examples):
     ex = pc_examples[:2]
     fp = flow_paths(pc_model, ex, block=4, methods=("euler",), steps=(3,), prefix="generated")
     assert fp.runs[("euler", 3)].shape[:2] == (4, 2)
-    short = [e for e in pc_examples if e.n_steps == 1][:1]
+    short = [min(pc_examples, key=lambda e: e.n_steps)]
     with pytest.raises(ValueError, match="fewer"):
-        flow_paths(pc_model, short, block=3)
+        flow_paths(pc_model, short, block=short[0].n_steps + 2)   # needs n_steps + 1 earlier blocks
     with pytest.raises(ValueError, match="methods"):
         flow_paths(pc_model, ex, methods=("rk4",))
     with pytest.raises(ValueError, match="noise must be"):
