@@ -264,3 +264,17 @@ def test_resuming_a_finished_run_trains_nothing_more(tmp_path):
     assert calls == []
     assert_same_tensors(tensors(tmp_path / "model.safetensors"), before)
     assert len(json.loads((tmp_path / "metrics.json").read_text())["evals"]) == 1
+
+
+@pytest.mark.parametrize("variant,observation", [("direct", "decision"), ("unildr", "reasoning")])
+def test_a_tabletop_run_trains_on_the_observation_time_of_its_policy(tmp_path, variant, observation):
+    # direct acts from x at decision time; the latent policy reasons from x at the reasoning update
+    from unildr_lab.tasks import get_task
+
+    task = get_task("tabletop", demos_per_family=2, max_steps=(6, 6, 6, 6))
+    runs.train("tabletop", variant, 0, tmp_path, steps=1, progress=False, task=task, batch_size=2,
+               model_overrides=dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2))
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    assert cfg["task_config"]["observation"] == observation
+    _, loaded, _ = runs.load_run(tmp_path)
+    assert loaded.cfg.observation == observation

@@ -66,6 +66,8 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     torch.manual_seed(seed)                          # the initial weights depend on the seed
     cfg = model_config(task, variant, backbone, **{**(model_overrides or {}),
                                                    **backbone_fields(backbone, janus_path)})
+    if hasattr(task, "for_config"):     # e.g. tabletop: `direct` reads x at decision time
+        task = task.for_config(cfg)
     model = UniLaDiR(cfg)
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
