@@ -77,6 +77,29 @@ def test_frozen_encoders_are_deterministic_and_shaped(task):
         e(cloud[:, :3])
 
 
+def test_standardised_features_have_unit_variance_and_stay_fixed(task):
+    """The fixed standardisers: fitted once (the same for a rebuilt task), per-feature
+    deviations of unit variance across scenes, constant codes kept, state context consistent."""
+    again = Tabletop(**TINY_TASK)
+    for m, n in task.standardisers.items():
+        other = again.standardisers[m]
+        assert torch.equal(n.mean, other.mean) and torch.equal(n.scale, other.scale)
+    batch = task.batch(0, 64, seed=0)
+    for i, lo in ((0, 0.5), (1, 0.3), (2, 0.5)):            # image, cloud (constant codes), state
+        v = torch.stack([ex.steps[i].gt for ex in batch]).var(0).mean()
+        assert lo < v < 2.5
+    raw = Tabletop(**TINY_TASK, standardise=False)
+    v_raw = torch.stack([ex.steps[1].gt for ex in raw.batch(0, 64, seed=0)]).var(0).mean()
+    assert v_raw < 0.2
+    scene = TabletopEnv().reset(2, "stack")
+    obs = task.observe(scene, 2)
+    enc, enc_raw = task.encode(obs), raw.encode(obs)
+    code = slice(12, None)                                  # the palette identity codes
+    assert torch.equal(enc.cloud[:, code], enc_raw.cloud[:, code])
+    assert torch.equal(task.encode_state(obs.state), enc.state)
+    assert torch.equal(raw.encode_state(obs.state), enc_raw.state)
+
+
 def test_palette_encoder_finds_objects_relative_to_the_gripper():
     scene = TabletopEnv().reset(2, "stack")
     cloud = point_cloud(scene, 512, seed=0)

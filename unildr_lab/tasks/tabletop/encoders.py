@@ -15,6 +15,14 @@ encoders of the paper's VLA (App. B.2) at toy scale.
   (local xyz, rgb), pooled per group by mean and max (a random, untrained PointNet), plus a
   fixed sinusoidal code of the cell;
 - :func:`encode_state`  robot state (8,) -> one token (1, 8), the identity.
+
+:class:`Standardiser` is the fixed affine map the task puts after each of them (SPEC §3.1
+keeps the targets frozen: it is fitted once, from a fixed seeded sample of expert scenes,
+when the task is built, see :meth:`.task.Tabletop.encode`). Raw, the encoders' outputs vary
+very little across scenes (per-feature variance across examples about 0.02 image, 0.08
+point cloud, 0.1 state), and a continuation target of so little variance was never learned
+(the loss sat at the targets' variance: the model predicted the mean). Standardised, each
+feature's deviation from its per-token mean has unit variance across scenes.
 """
 
 from __future__ import annotations
@@ -159,6 +167,29 @@ class PaletteCloudEncoder:
         rel = 4 * (mean - g)                                                              # (2C, 3)
         feats = torch.cat((present, count[:, None] / 32, mean, zmin, zmax, std, rel), dim=1)  # (2C, 12)
         return torch.cat((feats * present, self.identity), dim=1)
+
+
+class Standardiser:
+    """Fixed per-feature rescaling of token deviations: ``x -> mu + (x - mu) / s``.
+
+    Fitted on ``samples`` (M, N, F) (M observations of N tokens of width F): ``mu`` (N, F) is
+    the mean token, ``s_f`` (F,) the root of the across-example variance of feature f averaged
+    over the N tokens, 1 for a feature that never varies (identity / position codes, which
+    are therefore kept as they are). The per-token mean is kept, so the tokens stay as
+    distinguishable as before; each varying feature's deviation gets unit variance across
+    examples, pooled over tokens (rarely changing tokens stay rarely changing, no blow-up).
+    """
+
+    def __init__(self, samples: Tensor, eps: float = 1e-6):
+        if samples.ndim != 3 or len(samples) < 2:
+            raise ValueError(f"samples must be (M >= 2, N, F), got {tuple(samples.shape)}")
+        x = samples.double()
+        self.mean = x.mean(0).float()                                               # (N, F)
+        var = x.var(0).mean(0)                                                      # (F,)
+        self.scale = torch.where(var > eps, var.sqrt(), torch.ones_like(var)).float()  # (F,)
+
+    def __call__(self, tokens: Tensor) -> Tensor:
+        return self.mean + (tokens - self.mean) / self.scale
 
 
 def encode_state(state: np.ndarray) -> Tensor:

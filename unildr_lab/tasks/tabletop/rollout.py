@@ -30,7 +30,6 @@ from tqdm.auto import tqdm
 from ...chain import Example, Piece
 from ...interventions import INTERVENTIONS, intervene
 from ...sampler import decode_output, generate_chain, start_prefix
-from .encoders import encode_state
 from .families import instruction, success
 from .scene import Scene
 from .sim import ACTION_DIM, TabletopEnv
@@ -135,7 +134,8 @@ class Policy:
         states are read."""
         if self.needs_observation:
             self._reason(obs, instructions)
-        ctx = [Example(x.inputs, [], self._dummy, output_context=[Piece("state", encode_state(o.state))])
+        task = self.task
+        ctx = [Example(x.inputs, [], self._dummy, output_context=[Piece("state", task.encode_state(o.state))])
                for x, o in zip(self._x, obs, strict=True)]
         _, chunk = decode_output(self.model, self.prefix, ctx, self.generator)        # (B, H, 7)
         self.decisions += 1

@@ -37,7 +37,18 @@ Design notes (measured on 1 CPU thread, see the task's report):
 - ``ode_steps=3`` for the thought blocks (the action head keeps 10): with 10 the latent
   policy ran at about 0.6x the direct policy's decisions per second, with 3 at about 0.9x;
   at this size the generated chains were no worse with 3 steps than with 10 or 30.
-- Status at the default preset (2000 steps, seed 0): the direct policy succeeds in about
+- ``standardise=True`` (default): the frozen encoders' raw outputs vary little across
+  scenes (per-feature variance across examples 0.017 image, 0.07 point cloud, 0.14 state),
+  and after 400 steps the point-cloud continuation loss sat at 86 % of its targets'
+  variance (0.061 vs 0.071: the mean prediction). With the fixed standardisers it falls to
+  19 % (0.12 vs 0.64; state 15 %), the teacher chain carries more of the action (open-loop
+  cosine with z* 0.50 -> 0.68; 0.86 after 1000 steps) and ``direct`` gains too (0.12 ->
+  0.24). The *generated* chain did not improve (0.16 -> 0.12, 0.07 after 1000 steps, below
+  a constant mean chain's 0.19): each generated block's error is still about 0.8x its
+  across-example variance, and the action head, trained on z* only, is not robust to it.
+  No policy succeeds at 400 steps (30 rollouts), ``direct`` included.
+- Status before standardisation, at the default preset (2000 steps, seed 0): the direct
+  policy succeeds in about
   19 % of held-out rollouts, the latent policy in none. Read with the teacher chain z* it
   predicts the expert's action direction as well as the direct policy (cosine 0.78 vs
   0.81) and follows a swapped chain (0.06), so it uses its latents; the *generated* chain
@@ -55,7 +66,13 @@ from torch import Tensor
 
 from ...chain import Example, Piece, Step
 from ...vocab import Vocab
-from .encoders import FrozenCloudEncoder, FrozenImageEncoder, PaletteCloudEncoder, encode_state
+from .encoders import (
+    FrozenCloudEncoder,
+    FrozenImageEncoder,
+    PaletteCloudEncoder,
+    Standardiser,
+    encode_state,
+)
 from .expert import Demo, make_demos, run_expert
 from .families import WORDS
 from .observe import STATE_DIM, point_cloud, render, robot_state
@@ -66,6 +83,8 @@ TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training 
 EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
 _DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = seed * stride + i
 OBSERVATIONS = ("reasoning", "decision")
+STATS_DEMO_SEED, STATS_DEMOS = 424_242, 3          # the fixed sample the standardisers are fitted on
+_STANDARDISERS: dict[tuple, dict[str, Standardiser]] = {}   # fitted once per encoder config
 CLOUD_ENCODERS = ("palette", "random")
 
 
@@ -88,6 +107,10 @@ class TabletopTaskConfig:
     reason_every:      one reasoning update per this many decisions at evaluation (paper: 4).
     observation:       "reasoning" (x at tau0, the latent policy) or "decision" (x at tau,
                        the ``direct`` policy that re-encodes at every decision).
+    standardise:       put a fixed :class:`.encoders.Standardiser` after each frozen encoder
+                       (fitted once on ``STATS_DEMOS`` expert demos per family of reset
+                       seed ``STATS_DEMO_SEED``): features with unit variance across scenes,
+                       so continuation targets are learnable (see DESIGN NOTES).
     action_scale, action_offset:  a_n = (a - offset) / scale, per action dimension.
     max_steps:         rollout step limit per family (same order as ``families``).
     """
@@ -107,6 +130,7 @@ class TabletopTaskConfig:
     ratios: tuple[int, ...] = (1, 2, 4)
     reason_every: int = 4
     observation: str = "reasoning"
+    standardise: bool = True
     action_scale: tuple[float, ...] = (0.05, 0.05, 0.05, 1.0, 1.0, 0.3, 0.5)
     action_offset: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5)
     max_steps: tuple[int, ...] = (90, 90, 90, 220)
@@ -208,6 +232,23 @@ class Tabletop:
         self._pairs: np.ndarray | None = None                             # (P, 2) demo, tau0
         self._encoded: dict[tuple[int, int], Encoded] = {}
         self._instr: dict[str, Tensor] = {}
+        self.standardisers: dict[str, Standardiser] | None = None
+        if c.standardise:
+            key = (c.families, c.image_size, c.patch, c.image_width, c.cloud_points, c.cloud_grid,
+                   c.cloud_encoder, c.cloud_width, c.encoder_seed)
+            if key not in _STANDARDISERS:
+                _STANDARDISERS[key] = self._fit_standardisers()
+            self.standardisers = _STANDARDISERS[key]
+
+    def _fit_standardisers(self) -> dict[str, Standardiser]:
+        """Standardisers of the three encoders, fitted on every step of ``STATS_DEMOS`` expert
+        demos per family (reset seeds from ``STATS_DEMO_SEED``, never a held-out scene)."""
+        raw = []
+        for f in self.cfg.families:
+            for demo in make_demos(f, STATS_DEMOS, STATS_DEMO_SEED, self.sim_config):
+                raw += [self._encode_raw(self.observe(sc, demo.seed)) for sc in demo.scenes]
+        return {m: Standardiser(torch.stack([getattr(e, m) for e in raw]))
+                for m in ("image", "cloud", "state")}
 
     def for_config(self, model_cfg) -> Tabletop:
         """This task as a model of ``model_cfg`` should be trained on: x at tau0 for the latent
@@ -237,7 +278,21 @@ class Tabletop:
 
     def encode(self, obs: Observation) -> Encoded:
         """The frozen encoders on a full observation (the palette cloud encoder also gets the
-        grasp point, from the proprioceptive state, for its gripper-relative positions)."""
+        grasp point, from the proprioceptive state, for its gripper-relative positions), then
+        the fixed standardisers (``cfg.standardise``)."""
+        e = self._encode_raw(obs)
+        if self.standardisers is None:
+            return e
+        n = self.standardisers
+        return Encoded(n["image"](e.image), n["cloud"](e.cloud), n["state"](e.state))
+
+    def encode_state(self, state: np.ndarray) -> Tensor:
+        """The robot state (8,) as the model reads it: one token (1, 8), standardised like
+        :meth:`encode`'s (the action stream's output context at every decision)."""
+        s = encode_state(state)
+        return s if self.standardisers is None else self.standardisers["state"](s)
+
+    def _encode_raw(self, obs: Observation) -> Encoded:
         if obs.image is None or obs.cloud is None:
             raise ValueError("encode: the observation has no image / point cloud (observe(full=True))")
         if isinstance(self.cloud_encoder, PaletteCloudEncoder):
