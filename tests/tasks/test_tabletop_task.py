@@ -190,7 +190,7 @@ def test_tiny_model_trains_and_reloads(task, variant, tmp_path, monkeypatch):
     monkeypatch.setattr(task, "model_preset", lambda: {**Tabletop.model_preset(task), **TINY_MODEL})
     model = train("tabletop", variant, 0, tmp_path, steps=3, task=task, progress=False, batch_size=4)
     again, task2, cfg = load_run(tmp_path)
-    assert cfg["task"] == "tabletop" and task2.cfg == task.cfg
+    assert cfg["task"] == "tabletop" and task2.cfg == task.for_config(model.cfg).cfg   # direct: decision time
     assert again.cfg == model.cfg and again.cfg.reasoning == (variant == "unildr")
 
 
