@@ -208,9 +208,11 @@ def test_diagnose_reports_teacher_and_generated_chains(tmp_path, capsys):
     imgs = [s.gt for e in task.sample(6, seed=10_000) for s in e.steps if s.modality == "image"]
     import torch
     assert abs(res["target_floor"]["image"] - float(torch.stack(imgs).var(0).mean())) < 1e-6
-    # a perfect generator would give zero block error: check the measure with z* itself
+    # one error per block position of the teacher chains, each a non-negative ratio
     d = chain_diagnostics(model, task, n=6)
-    assert all(v >= 0 for v in d["block_rel_err"].values())
+    longest = max(e.n_steps for e in task.sample(6, seed=10_000))
+    assert set(d["block_rel_err"]) == set(range(1, longest + 1))
+    assert all(v >= 0 for v in d["block_rel_err"].values()) and d == chain_diagnostics(model, task, n=6)
     direct = runs.train("pointer-chase", "direct", 0, tmp_path / "direct", steps=1, progress=False,
                         batch_size=2, model_overrides=tiny)
     with pytest.raises(ValueError, match="latent chain"):

@@ -107,3 +107,14 @@ def test_cli_reproduce_rejects_unknown_analysis(capsys):
     with pytest.raises(SystemExit):
         cli.main(["reproduce", "--analyses", "nope"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_tabletop_rows_report_success_over_rollouts(tmp_path):
+    plan = Plan(tasks=("tabletop",), seeds=(0,), analyses=("baseline",), steps={"tabletop": 2},
+                eval_n={"tabletop": 2}, model_overrides={"tabletop": TINY},
+                train_overrides={"tabletop": {"batch_size": 2}})
+    res = reproduce(plan, tmp_path / "runs", tmp_path / "figures", progress=False)
+    assert {(r["variant"], r["intervention"]) for r in res["rows"]} == (
+        {("direct", "intact")} | {("unildr", iv) for iv in INTERVENTIONS})
+    assert all(r["metric"] == "success" and r["n"] == 2 and 0 <= r["value"] <= 1 for r in res["rows"])
+    assert (tmp_path / "figures" / "RESULTS.md").read_text().count("tabletop") >= 1

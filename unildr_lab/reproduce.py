@@ -54,6 +54,7 @@ ANALYSES: dict[str, dict] = {
 }
 PAPER_INTERVENTIONS = "zeroed -33.7 / -32.0, shuffled -23.7 / -22.0, cross -38.7 / -36.0 points (V*, RLBench)"
 METRIC = {"pointer-chase": "accuracy", "tabletop": "success"}
+COUNT = {"pointer-chase": "n", "tabletop": "n_rollouts"}      # examples / rollouts evaluated
 COLUMNS = ("task", "variant", "run", "seed", "intervention", "metric", "value", "n",
            "train_seed", "eval_seed", "train_seconds", "eval_seconds", "commit")
 
@@ -132,7 +133,7 @@ def _job(task: str, run: str, seed: int, folder: str, steps: int | None, eval_n:
             res["eval_seconds"] = time.perf_counter() - t0
             write_json(path, res)
         out.append({"task": task, "run": run, "seed": seed, "intervention": iv,
-                    "metric": METRIC[task], "value": float(res[METRIC[task]]), "n": int(res["n"]),
+                    "metric": METRIC[task], "value": float(res[METRIC[task]]), "n": int(res[COUNT[task]]),
                     "train_seed": seed, "eval_seed": EVAL_SEED_OFFSET + seed,
                     "train_seconds": round(float(metrics["train_seconds"]), 2),
                     "eval_seconds": round(float(res["eval_seconds"]), 2),
