@@ -18,8 +18,8 @@ from unildr_lab import runs
 from unildr_lab.cli import main
 from unildr_lab.variants import INTERVENTIONS, VARIANTS
 
-RESULT_KEYS = {"accuracy", "n", "by_hops", "n_by_hops", "mean_blocks", "stop_correct", "intervention",
-               "unchanged", "data_seed", "checkpoint", "task", "variant", "train_seed"}
+RESULT_KEYS = {"accuracy", "n", "by_hops", "n_by_hops", "at_least_hops", "mean_blocks", "stop_correct",
+               "intervention", "unchanged", "data_seed", "checkpoint", "task", "variant", "train_seed"}
 TINY = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2)
 
 
@@ -79,6 +79,13 @@ def test_evaluate_prints_and_writes_json(trained, capsys, tmp_path):
     assert (shown["variant"], shown["train_seed"], shown["data_seed"]) == ("unildr", 0, 10_000)
     assert sum(shown["n_by_hops"].values()) == 8 and shown["by_hops"].keys() == shown["n_by_hops"].keys()
     assert all(0 <= v <= 1 for v in shown["by_hops"].values())
+    hops = sorted(shown["n_by_hops"], key=int)
+    for h in hops:                                  # accuracy over the examples with >= h hops
+        ks = [k for k in hops if int(k) >= int(h)]
+        n = shown["n_by_hops"]
+        want = sum(shown["by_hops"][k] * n[k] for k in ks) / sum(n[k] for k in ks)
+        assert shown["at_least_hops"][h] == pytest.approx(want)
+    assert shown["at_least_hops"][hops[0]] == pytest.approx(shown["accuracy"])
     assert 0 <= shown["stop_correct"] <= 1 and 0 <= shown["mean_blocks"] <= 8
 
 

@@ -167,6 +167,19 @@ def test_a_run_writes_weights_config_and_metrics(tmp_path):
     assert_same_tensors(loaded.state_dict(), model.state_dict())
 
 
+def test_load_run_names_a_config_without_a_task_or_with_an_unknown_task_field(tmp_path):
+    from unildr_lab.checkpoint import CheckpointError
+    run(tmp_path)
+    cfg_path = tmp_path / "config.json"
+    good = json.loads(cfg_path.read_text())
+    cfg_path.write_text(json.dumps({k: v for k, v in good.items() if k != "task"}))
+    with pytest.raises(CheckpointError, match=r"config.json names no 'task'"):
+        runs.load_run(tmp_path)
+    cfg_path.write_text(json.dumps({**good, "task_config": {**good["task_config"], "maze_size": 3}}))
+    with pytest.raises(CheckpointError, match=r"task_config does not fit task 'pointer-chase'.*maze_size"):
+        runs.load_run(tmp_path)
+
+
 def test_history_logs_every_log_every_steps_and_the_last(tmp_path):
     run(tmp_path, log_every=4)
     hist = json.loads((tmp_path / "metrics.json").read_text())["history"]

@@ -20,7 +20,8 @@ def evaluate_answers(model, task, n: int = 500, data_seed: int = 10_000,
                      progress: bool = False) -> dict:
     """Accuracy of a VLM-task model on ``n`` examples drawn with ``data_seed``.
 
-    Returns ``accuracy``, ``n``, ``by_hops`` (accuracy per hop count), ``mean_blocks``,
+    Returns ``accuracy``, ``n``, ``by_hops`` (accuracy per hop count), ``at_least_hops``
+    (accuracy over the examples with at least h hops, for every h), ``mean_blocks``,
     ``stop_correct`` (fraction whose generated chain length equals the teacher's),
     ``unchanged`` (examples the intervention could not alter) and ``correct`` (per example).
     """
@@ -46,9 +47,15 @@ def evaluate_answers(model, task, n: int = 500, data_seed: int = 10_000,
     by_hops: dict[str, list[bool]] = {}
     for ex, c in zip(examples, correct, strict=True):
         by_hops.setdefault(str(ex.meta["hops"]), []).append(c)
+    hops_of = [ex.meta["hops"] for ex in examples]
+    at_least = {}
+    for h in sorted(set(hops_of)):
+        sel = [c for c, k in zip(correct, hops_of, strict=True) if k >= h]
+        at_least[str(h)] = sum(sel) / len(sel)
     return {
         "accuracy": sum(correct) / n,
         "n": n,
+        "at_least_hops": at_least,
         "by_hops": {h: sum(v) / len(v) for h, v in sorted(by_hops.items(), key=lambda kv: int(kv[0]))},
         "n_by_hops": {h: len(v) for h, v in sorted(by_hops.items(), key=lambda kv: int(kv[0]))},
         "mean_blocks": sum(blocks) / n,

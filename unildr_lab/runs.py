@@ -93,6 +93,14 @@ def _summary(metrics: dict) -> dict:
 
 def load_run(folder: Path):
     """``(model, task, config_json)`` of a checkpoint folder written by :func:`train`."""
+    from .checkpoint import CheckpointError
+
     model, cfg_json = load_model(folder)
-    task = get_task(cfg_json["task"], **cfg_json.get("task_config", {}))
+    where = Path(folder) / "config.json"
+    if "task" not in cfg_json:
+        raise CheckpointError(f"{where} names no 'task': not a run written by `unildr-lab train`")
+    try:
+        task = get_task(cfg_json["task"], **cfg_json.get("task_config", {}))
+    except TypeError as err:            # a task_config field this version does not know
+        raise CheckpointError(f"{where}: task_config does not fit task {cfg_json['task']!r}: {err}") from None
     return model, task, cfg_json

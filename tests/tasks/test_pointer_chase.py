@@ -11,12 +11,14 @@ import torch
 from unildr_lab.tasks import get_task
 from unildr_lab.tasks.pointer_chase import (
     DIM,
+    HELD_OUT_EVERY,
     PALETTE,
     FrozenPatchEncoder,
     PointerChase,
     PointerChaseConfig,
     Puzzle,
     cell_word,
+    held_out_grid,
     make_puzzle,
     render,
 )
@@ -35,18 +37,22 @@ def key(ex) -> tuple:
 
 def raw_features(cfg: PointerChaseConfig, puzzle: Puzzle, highlight=None) -> torch.Tensor:
     """What the encoder should read from ``render(cfg, puzzle, highlight)``, built from the puzzle:
-    per cell [colour one-hot (C); target cell one-hot (G*G); own cell one-hot (G*G); lit], the
-    colour and target zero for a cell greyed out by the highlight of another. (G*G, raw)"""
+    per cell [colour one-hot (C); target cell code (2G); own cell code (2G); lit], a cell code being
+    the one-hot of its row then the one-hot of its column, the colour and target zero for a cell
+    greyed out by the highlight of another. (G*G, raw)"""
     G, C = cfg.grid, cfg.n_colours
+
+    def code(r, c):
+        return np.concatenate([np.eye(G)[r], np.eye(G)[c]])
+
     rows = []
     for r in range(G):
         for c in range(G):
             seen = highlight is None or (r, c) == tuple(highlight)
-            colour, target, own = np.zeros(C), np.zeros(G * G), np.zeros(G * G)
+            colour, target, own = np.zeros(C), np.zeros(2 * G), code(r, c)
             if seen:
                 colour[puzzle.colours[r, c]] = 1
-                target[puzzle.pointers[r, c, 0] * G + puzzle.pointers[r, c, 1]] = 1
-            own[r * G + c] = 1
+                target = code(*puzzle.pointers[r, c])
             lit = [float(highlight is not None and (r, c) == tuple(highlight))]
             rows.append(np.concatenate([colour, target, own, lit]))
     return torch.tensor(np.stack(rows), dtype=torch.float32)
@@ -79,11 +85,21 @@ def test_the_encoder_is_the_same_for_the_same_seed():
     assert torch.equal(a.rotation, b.rotation) and not torch.equal(a.rotation, c.rotation)
 
 
-def test_training_and_held_out_streams_are_disjoint(task):
-    held_out = {key(e) for seed in (0, 1, 10_000) for e in task.sample(100, seed=seed)}
-    training = {key(e) for seed in (0, 1) for step in range(10) for e in task.batch(step, 16, seed)}
-    assert len(held_out) == 300 and len(training) == 320        # and no repeats within a stream
-    assert held_out.isdisjoint(training)
+def grid_key(ex) -> tuple:
+    p = ex.meta["puzzle"]
+    return (p.colours.tobytes(), p.pointers.tobytes())
+
+
+def test_held_out_grids_never_appear_in_training(task):
+    held_out = [e for seed in (0, 1, 10_000) for e in task.sample(100, seed=seed)]
+    training = [e for seed in (0, 1) for step in range(10) for e in task.batch(step, 16, seed)]
+    assert all(held_out_grid(e.meta["puzzle"]) for e in held_out)
+    assert not any(held_out_grid(e.meta["puzzle"]) for e in training)
+    assert {grid_key(e) for e in held_out}.isdisjoint({grid_key(e) for e in training})
+    assert len({key(e) for e in held_out}) > 250 and len({key(e) for e in training}) > 300
+    rng = np.random.default_rng(0)          # the split holds out about 1 in HELD_OUT_EVERY grids
+    share = np.mean([held_out_grid(make_puzzle(task.cfg, rng)) for _ in range(2000)])
+    assert abs(share - 1 / HELD_OUT_EVERY) < 0.03
 
 
 def test_hops_cover_the_configured_range(task):
@@ -109,8 +125,9 @@ def test_the_chain_is_the_start_then_one_cell_per_hop_text_and_image_alternating
                 assert v.decode(step.features) == f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}"
             else:
                 assert step.modality == "image"
-                assert torch.equal(step.features, task.encoder(render(cfg, p, highlight=(r, c))))
-                assert step.features.shape == (cfg.grid ** 2, cfg.feature_dim)
+                lit = task.encoder(render(cfg, p, highlight=(r, c)))          # (G*G, F)
+                assert step.features.shape == (1, cfg.feature_dim)            # pooled: one token
+                assert torch.equal(step.features, lit[r * cfg.grid + c][None])  # = the shown cell
             if i + 1 < len(cells):                      # each step points at the next
                 assert tuple(int(u) for u in p.pointers[r, c]) == cells[i + 1]
 
@@ -134,6 +151,26 @@ def test_path_follows_the_pointers():
     p = Puzzle(np.zeros((G, G), dtype=np.int64), pointers, (0, 0), hops=4)
     assert p.path() == [(1, 2), (2, 1), (0, 0), (1, 2)]
     assert p.cells() == [(0, 0), (1, 2), (2, 1), (0, 0), (1, 2)]
+
+
+def test_distinct_colours_give_every_cell_its_own_colour(task):
+    for ex in task.sample(50, seed=1):
+        colours = ex.meta["puzzle"].colours.ravel()
+        assert len(set(colours.tolist())) == colours.size
+    cfg = PointerChaseConfig(grid=3, n_colours=2, distinct_colours=False)
+    assert len(set(make_puzzle(cfg, np.random.default_rng(0)).colours.ravel().tolist())) <= 2
+
+
+def test_pooled_is_the_mean_of_the_cells_shown():
+    cfg = PointerChaseConfig(grid=3, n_colours=8, distinct_colours=False)
+    enc = FrozenPatchEncoder(cfg)
+    p = make_puzzle(cfg, np.random.default_rng(3))
+    full = render(cfg, p)
+    torch.testing.assert_close(enc.pooled(full), enc(full).mean(0, keepdim=True))
+    lit = render(cfg, p, highlight=(2, 1))
+    torch.testing.assert_close(enc.pooled(lit), enc(lit)[7:8])
+    with pytest.raises(ValueError, match="every cell of the image is greyed out"):
+        enc.pooled(np.full_like(full, DIM))
 
 
 def test_no_pointer_names_its_own_cell():
@@ -193,13 +230,13 @@ def test_one_cells_colour_changes_only_that_cells_token(task):
     cfg, enc = task.cfg, task.encoder
     p = task.sample(1, seed=9)[0].meta["puzzle"]
     q = Puzzle(p.colours.copy(), p.pointers.copy(), p.start, p.hops)
-    q.colours[1, 2] = (p.colours[1, 2] + 1) % cfg.n_colours
+    q.colours[1, 0] = (p.colours[1, 0] + 1) % cfg.n_colours
     a, b = enc(render(cfg, p)), enc(render(cfg, q))
     changed = (a != b).any(-1).nonzero().flatten().tolist()
-    assert changed == [1 * cfg.grid + 2]
+    assert changed == [1 * cfg.grid + 0]
     diff = read_out(enc, b - a)[changed[0], : cfg.n_colours]
-    assert diff[q.colours[1, 2]] == pytest.approx(1, abs=1e-5)
-    assert diff[p.colours[1, 2]] == pytest.approx(-1, abs=1e-5)
+    assert diff[q.colours[1, 0]] == pytest.approx(1, abs=1e-5)
+    assert diff[p.colours[1, 0]] == pytest.approx(-1, abs=1e-5)
 
 
 def test_a_highlight_lights_its_cell_and_blanks_the_others(task):
@@ -207,20 +244,21 @@ def test_a_highlight_lights_its_cell_and_blanks_the_others(task):
     G, C = cfg.grid, cfg.n_colours
     p = task.sample(1, seed=11)[0].meta["puzzle"]
     plain = read_out(enc, enc(render(cfg, p)))
-    cell = (2, 0)
+    cell = (1, 0)
     lit = read_out(enc, enc(render(cfg, p, highlight=cell)))
     k = cell[0] * G + cell[1]
     delta = lit - plain
     assert delta[k, -1] == pytest.approx(1, abs=1e-5)                  # lit
     assert delta[k, :-1].abs().max() < 1e-5                            # colour, pointer, place kept
     others = [i for i in range(G * G) if i != k]
-    assert lit[others, : C + G * G].abs().max() < 1e-5                 # colour and pointer zero
-    torch.testing.assert_close(lit[others, C + G * G:], plain[others, C + G * G:], rtol=0, atol=1e-5)
+    assert lit[others, : C + 2 * G].abs().max() < 1e-5                 # colour and pointer zero
+    torch.testing.assert_close(lit[others, C + 2 * G:], plain[others, C + 2 * G:], rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("grid,cell_px", [(2, 5), (3, 5), (4, 6), (5, 5), (9, 9)])
 def test_the_read_out_is_exact_on_other_grids(grid, cell_px):
-    cfg = PointerChaseConfig(grid=grid, cell_px=cell_px, feature_dim=8 + 2 * grid ** 2 + 1)
+    cfg = PointerChaseConfig(grid=grid, cell_px=cell_px, n_colours=8, distinct_colours=False,
+                             feature_dim=8 + 4 * grid + 1)
     enc = FrozenPatchEncoder(cfg)
     rng = np.random.default_rng(grid)
     for _ in range(5):
@@ -234,12 +272,12 @@ def test_the_read_out_is_exact_on_other_grids(grid, cell_px):
 def test_cell_sizes_too_small_for_the_highlight_are_refused(cell_px):
     # at 3-4 pixels the highlight's two white rows would overwrite rows the encoder reads
     with pytest.raises(ValueError, match=rf"cell_px={cell_px} must be >= max\(grid, 5\)"):
-        PointerChaseConfig(grid=3, cell_px=cell_px)
+        PointerChaseConfig(grid=3, cell_px=cell_px, distinct_colours=False)
 
 
 def test_the_encoder_rejects_an_image_of_another_size(task):
-    with pytest.raises(ValueError, match=r"image must be \(18, 18, 3\), got \(12, 18, 3\)"):
-        task.encoder(np.zeros((12, 18, 3), dtype=np.uint8))
+    with pytest.raises(ValueError, match=r"image must be \(10, 10, 3\), got \(12, 10, 3\)"):
+        task.encoder(np.zeros((12, 10, 3), dtype=np.uint8))
 
 
 # --- configuration ------------------------------------------------------------------------------
@@ -249,7 +287,8 @@ def test_the_encoder_rejects_an_image_of_another_size(task):
     (dict(grid=10, cell_px=10), "grid must be in 2..9, got 10"),
     (dict(n_colours=1), "n_colours must be in 2..8, got 1"),
     (dict(n_colours=9), "n_colours must be in 2..8, got 9"),
-    (dict(grid=6, cell_px=5), r"cell_px=5 must be >= max\(grid, 5\)"),
+    (dict(grid=6, cell_px=5, distinct_colours=False), r"cell_px=5 must be >= max\(grid, 5\)"),
+    (dict(grid=3), r"distinct_colours needs n_colours >= grid\*\*2 = 9, got 4"),
     (dict(cell_px=2), r"cell_px=2 must be >= max\(grid, 5\)"),
     (dict(min_hops=4, max_hops=3), "need 1 <= min_hops <= max_hops, got 4, 3"),
     (dict(min_hops=0), "need 1 <= min_hops <= max_hops, got 0"),
@@ -260,12 +299,12 @@ def test_config_validation(kw, match):
 
 
 def test_feature_dim_must_hold_a_cells_features():
-    with pytest.raises(ValueError, match="feature_dim=20 is smaller than the 25 features of a cell"):
-        PointerChase(PointerChaseConfig(feature_dim=20))     # 6 colours + 2 * 9 cells + lit
+    with pytest.raises(ValueError, match="feature_dim=12 is smaller than the 13 features of a cell"):
+        PointerChase(PointerChaseConfig(feature_dim=12))     # 4 colours + 2 * (2 + 2) code + lit
 
 
 def test_get_task_passes_the_config_and_names_unknown_tasks():
-    t = get_task("pointer-chase", grid=4, max_hops=3)
+    t = get_task("pointer-chase", grid=4, max_hops=3, distinct_colours=False)
     assert (t.cfg.grid, t.cfg.max_hops, t.name) == (4, 3, "pointer-chase")
     assert t.feature_dims == {"image": t.cfg.feature_dim}
     assert all(w in t.vocab.stoi for w in t.cfg.words)

@@ -11,7 +11,7 @@ from unildr_lab.model import UniLaDiR  # noqa: E402
 from unildr_lab.runs import model_config  # noqa: E402
 from unildr_lab.tasks import get_task  # noqa: E402
 
-TINY = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8)
+TINY = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=4)
 
 
 def tiny_model(task, variant: str = "unildr", seed: int = 0, **kw) -> UniLaDiR:

@@ -72,6 +72,8 @@ def test_exported_viser_scene_renders(tmp_path):
         add_latent_paths(server, np.random.default_rng(0).normal(size=(4, 8, 3)) * 0.2)
         page = export_html(server, tmp_path / "scene.html")
     img = screenshot(page.as_uri(), tmp_path / "scene.png")     # the server is gone: file only
+    if coloured_share(img) == 0.0:    # on a loaded machine the WebGL scene can miss the budget
+        img = screenshot(page.as_uri(), tmp_path / "scene-retry.png", budget_ms=30000)
     assert grey_variance(img) > MIN_VARIANCE
     assert coloured_share(img) > 1e-3, "no coloured pixels where the point cloud should be"
 

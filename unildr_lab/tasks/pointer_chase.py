@@ -6,15 +6,28 @@ target's row, in its second pixel row a white pixel at the column of the target'
 The question gives a start cell and a hop count h; the answer is the colour of the cell
 reached after following h pointers. ::
 
-    x   = [image patches (G*G, F); "start r1c2 hops h"]
+    x   = [image patches (G*G, F); "start r1c0 hops h"]
     s_0 = the start cell, s_i = the cell after i hops (h + 1 steps), alternately
-          text  ("at r1c2 red to r0c1": the cell, its colour, where its pointer goes) and
-          image (the grid with that cell highlighted: every other cell greyed out)
+          text  ("at r1c0 red to r0c1": the cell, its colour, where its pointer goes) and
+          image (the grid with that cell highlighted and every other cell greyed out,
+                 encoded as one pooled token: see FrozenPatchEncoder.pooled)
     y   = "X" (the colour after h hops)
 
-Each step holds what the next one needs (where the pointer goes), so one step of the
-chain is one look-up in the grid; a ``direct`` model must chain all h look-ups inside its
-layers, which is what makes the chain *needed* at larger h.
+Each step holds what the next one needs (where the pointer goes), so one step of the chain is
+one look-up in the grid; a ``direct`` model must chain all h look-ups inside its layers.
+
+The default design (2 x 2 grid, a colour of its own for every cell, 1-6 hops, 3000 training
+steps) is the one where the claim holds; what we changed and why (measured, see the README):
+every later block needs a look-up into the grid keyed by a *computed* value (the previous
+thought), and such look-ups sit on a long plateau before they are learned. On a 3 x 3 grid with
+6 colours neither the reasoner nor ``direct`` got past it within our budgets; on the 2 x 2 grid
+the reasoner gets past it after about 1100 steps *if the learning rate is still high then*
+(a 1000-step cosine schedule decays too early and stays at chance), hence 3000 steps at 3e-3.
+With repeated colours ``direct`` scored well above chance from colour statistics alone, without
+following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
+are factored (row one-hot, column one-hot) and step images are one pooled token, which keeps
+the continuation targets informative and the packed sequences short. The 2 x 2 grid has only
+1944 grids, so held-out grids (:func:`held_out_grid`) are split off and never trained on.
 
 Images are encoded by :class:`FrozenPatchEncoder`, which is not trained (see its docstring);
 the same ``encoder_seed`` always gives the same encoder.
@@ -22,6 +35,7 @@ the same ``encoder_seed`` always gives the same encoder.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 
@@ -33,6 +47,7 @@ from ..chain import Example, Piece, Step
 from ..vocab import Vocab
 
 TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
+HELD_OUT_EVERY = 5                          # 1 in 5 grids is held out for evaluation
 DIM = 60                                    # grey level of a cell that is not highlighted
 
 PALETTE = {
@@ -44,9 +59,10 @@ PALETTE = {
 
 @dataclass
 class PointerChaseConfig:
-    grid: int = 3                 # G: the grid is G x G cells
-    n_colours: int = 6
-    cell_px: int = 6              # P: each cell is P x P pixels (P >= max(G, 5))
+    grid: int = 2                 # G: the grid is G x G cells
+    n_colours: int = 4
+    distinct_colours: bool = True  # every cell has its own colour (needs n_colours >= G*G)
+    cell_px: int = 5              # P: each cell is P x P pixels (P >= max(G, 5))
     min_hops: int = 1
     max_hops: int = 6
     feature_dim: int = 48         # F of an image patch token
@@ -57,6 +73,9 @@ class PointerChaseConfig:
             raise ValueError(f"grid must be in 2..9, got {self.grid}")
         if not 2 <= self.n_colours <= len(PALETTE):
             raise ValueError(f"n_colours must be in 2..{len(PALETTE)}, got {self.n_colours}")
+        if self.distinct_colours and self.n_colours < self.grid ** 2:
+            raise ValueError(f"distinct_colours needs n_colours >= grid**2 = {self.grid ** 2}, "
+                             f"got {self.n_colours}")
         if self.cell_px < max(self.grid, 5):   # 2 pointer rows, a background row, 2 highlight rows
             raise ValueError(f"cell_px={self.cell_px} must be >= max(grid, 5) to draw pointers")
         if not 1 <= self.min_hops <= self.max_hops:
@@ -101,9 +120,23 @@ class Puzzle:
         return out
 
 
+def held_out_grid(puzzle: Puzzle) -> bool:
+    """Whether a grid (its colours and pointers, not the start or hop count) belongs to the
+    held-out split: a fixed hash of the grid, so about 1 in ``HELD_OUT_EVERY`` grids is held out,
+    the same on every machine. Training never draws these grids; evaluation draws only these.
+    (The 2 x 2 default has only 4! * 3**4 = 1944 grids, so a seed stream alone would not keep
+    test grids out of training.)"""
+    h = hashlib.blake2b(puzzle.colours.astype(np.int64).tobytes()
+                        + puzzle.pointers.astype(np.int64).tobytes(), digest_size=8)
+    return int.from_bytes(h.digest(), "little") % HELD_OUT_EVERY == 0
+
+
 def make_puzzle(cfg: PointerChaseConfig, rng: np.random.Generator, hops: int | None = None) -> Puzzle:
     G = cfg.grid
-    colours = rng.integers(cfg.n_colours, size=(G, G))
+    if cfg.distinct_colours:
+        colours = rng.permutation(cfg.n_colours)[: G * G].reshape(G, G)
+    else:
+        colours = rng.integers(cfg.n_colours, size=(G, G))
     flat = np.empty(G * G, dtype=np.int64)
     for k in range(G * G):              # a pointer never points at its own cell
         t = rng.integers(G * G - 1)
@@ -137,7 +170,7 @@ class FrozenPatchEncoder:
     Not trained: like a pretrained vision encoder it turns pixels into *semantic* patch
     features, here by a fixed read-out of each cell — its colour (one-hot over the
     palette, from the cell's background pixels), the cell its pointer names and the cell's
-    own place (both as the same sinusoidal code of (row, col)), and whether it is
+    own place (both as the same code: one-hot of the row, then of the column), and whether it is
     highlighted — followed by a fixed random rotation to width F drawn from
     ``encoder_seed``. The read-out is exact for images drawn by :func:`render`.
     """
@@ -156,11 +189,14 @@ class FrozenPatchEncoder:
 
     @property
     def _code_width(self) -> int:
-        return self.cfg.grid ** 2
+        return 2 * self.cfg.grid
 
     def code(self, rc: Tensor) -> Tensor:
-        """One-hot code of cells rc (N, 2) -> (N, G*G)."""
-        return torch.nn.functional.one_hot(rc[:, 0] * self.cfg.grid + rc[:, 1], self.cfg.grid ** 2).float()
+        """Code of cells rc (N, 2) -> (N, 2G): one-hot of the row, then one-hot of the column.
+        Factored, so a cell in the same row (or column) as another shares half its code."""
+        G = self.cfg.grid
+        one_hot = torch.nn.functional.one_hot
+        return torch.cat((one_hot(rc[:, 0], G), one_hot(rc[:, 1], G)), -1).float()
 
     def __call__(self, image: np.ndarray) -> Tensor:
         G, P = self.cfg.grid, self.cfg.cell_px
@@ -180,6 +216,18 @@ class FrozenPatchEncoder:
         feats = torch.cat((torch.nn.functional.one_hot(colour, self.cfg.n_colours).float() * seen,
                            self.code(target) * seen, self.code(own), lit), dim=-1)  # (G*G, raw)
         return feats @ self.rotation
+
+    def pooled(self, image: np.ndarray) -> Tensor:
+        """One global token of an image, (1, F): the mean of the patch tokens of the cells that are
+        not greyed out (saliency pooling). For a step image, where only the current cell is
+        shown, it is that cell's token: its colour, pointer, place and highlight."""
+        tokens = self(image)                                                      # (G*G, F)
+        G, P = self.cfg.grid, self.cfg.cell_px
+        cells = torch.from_numpy(np.ascontiguousarray(image)).reshape(G, P, G, P, 3)
+        seen = ~(cells[:, 2, :, -3] == DIM).all(-1).reshape(-1)                   # (G*G,)
+        if not bool(seen.any()):
+            raise ValueError("pooled(): every cell of the image is greyed out")
+        return tokens[seen].mean(0, keepdim=True)
 
 
 class PointerChase:
@@ -208,7 +256,7 @@ class PointerChase:
                 colour = cfg.colours[puzzle.colours[r, c]]
                 steps.append(Step("text", v.encode(f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}")))
             else:             # the same, as the grid with that cell highlighted
-                steps.append(Step("image", self.encoder(render(cfg, puzzle, highlight=(r, c)))))
+                steps.append(Step("image", self.encoder.pooled(render(cfg, puzzle, highlight=(r, c)))))
         r, c = puzzle.path()[-1]
         answer = cfg.colours[puzzle.colours[r, c]]
         return Example(x, steps, Piece("text", v.encode(answer)),
@@ -216,27 +264,34 @@ class PointerChase:
                              "puzzle": puzzle})
 
     def sample(self, n: int, seed: int, hops: int | None = None) -> list[Example]:
-        """``n`` held-out examples, the same for the same seed (a stream disjoint from training)."""
-        return self._draw(n, np.random.default_rng((EVAL_STREAM, seed)), hops)
+        """``n`` held-out examples, the same for the same seed: drawn from their own seed stream and
+        only on held-out grids (:func:`held_out_grid`), which training never shows."""
+        return self._draw(n, np.random.default_rng((EVAL_STREAM, seed)), hops, held_out=True)
 
     def batch(self, step: int, batch_size: int, seed: int) -> list[Example]:
         """Training batch number ``step``: a pure function of (seed, step), so resuming is exact."""
-        return self._draw(batch_size, np.random.default_rng((TRAIN_STREAM, seed, step)), None)
+        return self._draw(batch_size, np.random.default_rng((TRAIN_STREAM, seed, step)), None,
+                          held_out=False)
 
-    def _draw(self, n: int, rng: np.random.Generator, hops: int | None) -> list[Example]:
-        return [self.example(make_puzzle(self.cfg, rng, hops)) for _ in range(n)]
+    def _draw(self, n: int, rng: np.random.Generator, hops: int | None, held_out: bool) -> list[Example]:
+        out = []
+        while len(out) < n:      # rejection: about 1 in HELD_OUT_EVERY grids is held out
+            p = make_puzzle(self.cfg, rng, hops)
+            if held_out_grid(p) == held_out:
+                out.append(self.example(p))
+        return out
 
     def is_correct(self, example: Example, answer_ids: Tensor) -> bool:
         return self.vocab.decode(answer_ids) == example.meta["answer"]
 
     def model_preset(self) -> dict:
         """UniLaDiRConfig fields of this toy, shared by every variant."""
-        return dict(output="text", hidden_size=128, num_layers=4, num_heads=4, d_latent=32,
-                    n_query=4, max_blocks=8, max_answer_tokens=4, max_target_tokens=32)
+        return dict(output="text", hidden_size=128, num_layers=4, num_heads=4, d_latent=8,
+                    n_query=1, max_blocks=8, max_answer_tokens=4, max_target_tokens=32)
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant."""
-        return dict(steps=800, batch_size=64, lr=1e-3)
+        return dict(steps=3000, batch_size=32, lr=3e-3)
 
     def evaluate(self, model, **kw) -> dict:
         from ..evaluate import evaluate_answers
