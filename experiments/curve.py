@@ -63,8 +63,11 @@ def main(argv: list[str] | None = None) -> None:
                   f"{time.perf_counter() - t0:6.0f} s  {losses}", flush=True)
 
     runs.Trainer = Logged            # runs.train builds its Trainer through this name
-    runs.train("pointer-chase", args.variant, args.seed, None, steps=args.steps, progress=False,
-               task=task, eval_n=args.n, eval_every=args.every, model_overrides=model_kw, **train_kw)
+    try:
+        runs.train("pointer-chase", args.variant, args.seed, None, steps=args.steps, progress=False,
+                   task=task, eval_n=args.n, eval_every=args.every, model_overrides=model_kw, **train_kw)
+    finally:
+        runs.Trainer = Trainer
 
 
 if __name__ == "__main__":
