@@ -310,3 +310,15 @@ def test_get_task_passes_the_config_and_names_unknown_tasks():
     assert all(w in t.vocab.stoi for w in t.cfg.words)
     with pytest.raises(ValueError, match="unknown task 'maze'; known: pointer-chase, tabletop"):
         get_task("maze")
+
+
+def test_memoised_encoder_outputs_are_exact_copies(task):
+    enc = FrozenPatchEncoder(task.cfg)
+    p = task.sample(1, seed=4)[0].meta["puzzle"]
+    img = render(task.cfg, p, highlight=tuple(p.start))
+    first, again = enc(img), enc(img)
+    assert torch.equal(first, again) and first.data_ptr() != again.data_ptr()
+    again.add_(1.0)                                   # a caller's change never reaches the memo
+    assert torch.equal(enc(img), first) and torch.equal(enc.pooled(img), enc.pooled(img))
+    fresh = FrozenPatchEncoder(task.cfg)
+    assert torch.equal(fresh._encode(img), first) and torch.equal(fresh._pool(img), enc.pooled(img))

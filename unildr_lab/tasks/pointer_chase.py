@@ -47,6 +47,7 @@ from ..chain import Example, Piece, Step
 from ..vocab import Vocab
 
 TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
+MEMO_LIMIT = 200_000                        # memoised encoder outputs kept at most
 HELD_OUT_EVERY = 5                          # 1 in 5 grids is held out for evaluation
 DIM = 60                                    # grey level of a cell that is not highlighted
 
@@ -186,6 +187,7 @@ class FrozenPatchEncoder:
         q, _ = torch.linalg.qr(torch.randn(F, F, generator=g))
         self.rotation = q[:raw] * math.sqrt(F / raw)                              # (raw, F)
         self.palette = torch.tensor([PALETTE[c] for c in cfg.colours], dtype=torch.float32)
+        self._memo: dict[tuple[str, bytes], Tensor] = {}   # image bytes -> tokens (a pure function)
 
     @property
     def _code_width(self) -> int:
@@ -199,9 +201,25 @@ class FrozenPatchEncoder:
         return torch.cat((one_hot(rc[:, 0], G), one_hot(rc[:, 1], G)), -1).float()
 
     def __call__(self, image: np.ndarray) -> Tensor:
+        return self._memoised("tokens", image, self._encode)
+
+    def _memoised(self, kind: str, image: np.ndarray, fn) -> Tensor:
+        """The encoder is a pure function of the pixels, so its outputs are memoised by the image
+        bytes (a 2 x 2 grid has fewer than 10^4 distinct images); a copy is returned."""
         G, P = self.cfg.grid, self.cfg.cell_px
         if image.shape != (G * P, G * P, 3):
             raise ValueError(f"image must be ({G * P}, {G * P}, 3), got {image.shape}")
+        key = (kind, np.ascontiguousarray(image, dtype=np.uint8).tobytes())
+        out = self._memo.get(key)
+        if out is None:
+            out = fn(image)
+            if len(self._memo) >= MEMO_LIMIT:
+                self._memo.clear()
+            self._memo[key] = out
+        return out.clone()
+
+    def _encode(self, image: np.ndarray) -> Tensor:
+        G, P = self.cfg.grid, self.cfg.cell_px
         cells = torch.from_numpy(np.ascontiguousarray(image)).float()
         cells = cells.reshape(G, P, G, P, 3).permute(0, 2, 1, 3, 4).reshape(G * G, P, P, 3)
         bg = cells[:, 2, -3]                                                      # a background pixel
@@ -221,6 +239,9 @@ class FrozenPatchEncoder:
         """One global token of an image, (1, F): the mean of the patch tokens of the cells that are
         not greyed out (saliency pooling). For a step image, where only the current cell is
         shown, it is that cell's token: its colour, pointer, place and highlight."""
+        return self._memoised("pooled", image, self._pool)
+
+    def _pool(self, image: np.ndarray) -> Tensor:
         tokens = self(image)                                                      # (G*G, F)
         G, P = self.cfg.grid, self.cfg.cell_px
         cells = torch.from_numpy(np.ascontiguousarray(image)).reshape(G, P, G, P, 3)
@@ -286,12 +307,12 @@ class PointerChase:
 
     def model_preset(self) -> dict:
         """UniLaDiRConfig fields of this toy, shared by every variant."""
-        return dict(output="text", hidden_size=128, num_layers=4, num_heads=4, d_latent=8,
+        return dict(output="text", hidden_size=64, num_layers=4, num_heads=4, d_latent=8,
                     n_query=1, max_blocks=8, max_answer_tokens=4, max_target_tokens=32)
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant."""
-        return dict(steps=3000, batch_size=32, lr=3e-3)
+        return dict(steps=2000, batch_size=32, lr=3e-3)
 
     def evaluate(self, model, **kw) -> dict:
         from ..evaluate import evaluate_answers
