@@ -16,13 +16,13 @@ reached after following h pointers. ::
 Each step holds what the next one needs (where the pointer goes), so one step of the chain is
 one look-up in the grid; a ``direct`` model must chain all h look-ups inside its layers.
 
-The default design (2 x 2 grid, a colour of its own for every cell, 1-6 hops, 3000 training
-steps) is the one where the claim holds; what we changed and why (measured, see the README):
-every later block needs a look-up into the grid keyed by a *computed* value (the previous
-thought), and such look-ups sit on a long plateau before they are learned. On a 3 x 3 grid with
-6 colours neither the reasoner nor ``direct`` got past it within our budgets; on the 2 x 2 grid
-the reasoner gets past it after about 1100 steps *if the learning rate is still high then*
-(a 1000-step cosine schedule decays too early and stays at chance), hence 3000 steps at 3e-3.
+The default design (2 x 2 grid, a colour of its own for every cell, 1-6 hops; hidden 64, 2000
+training steps at 3e-3) is the one where the claim holds; what we changed and why (measured,
+see the README): every later block needs a look-up into the grid keyed by a *computed* value
+(the previous thought), and such look-ups sit on a long plateau before they are learned. On a
+3 x 3 grid with 6 colours neither the reasoner nor ``direct`` got past it within our budgets;
+on the 2 x 2 grid the reasoner gets past it after about 750-1100 steps *if the learning rate is
+still high then* (with a 1500-step cosine schedule it has decayed too far), hence 2000 steps.
 With repeated colours ``direct`` scored well above chance from colour statistics alone, without
 following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
 are factored (row one-hot, column one-hot) and step images are one pooled token, which keeps
