@@ -17,12 +17,13 @@ Each step holds what the next one needs (where the pointer goes), so one step of
 one look-up in the grid; a ``direct`` model must chain all h look-ups inside its layers.
 
 The default design (2 x 2 grid, a colour of its own for every cell, 1-6 hops; hidden 64, 2000
-training steps at 3e-3) is the one where the claim holds; what we changed and why (measured,
+training steps of 32 at 3e-3) is the one where the claim holds; what we changed and why (measured,
 see the README): every later block needs a look-up into the grid keyed by a *computed* value
 (the previous thought), and such look-ups sit on a long plateau before they are learned. On a
 3 x 3 grid with 6 colours neither the reasoner nor ``direct`` got past it within our budgets;
 on the 2 x 2 grid the reasoner gets past it after about 750-1100 steps *if the learning rate is
 still high then* (with a 1500-step cosine schedule it has decayed too far), hence 2000 steps.
+Batches of 16 halve the cost of a step, but then the three seeds reached 0.94, 0.80 and 0.25.
 With repeated colours ``direct`` scored well above chance from colour statistics alone, without
 following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
 are factored (row one-hot, column one-hot) and step images are one pooled token, which keeps
