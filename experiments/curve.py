@@ -19,7 +19,6 @@ import torch
 
 from unildr_lab import runs
 from unildr_lab.tasks.pointer_chase import PointerChase, PointerChaseConfig
-from unildr_lab.train import Trainer
 
 
 def parse_fields(items: list[str]) -> tuple[dict, dict, dict]:
@@ -52,22 +51,17 @@ def main(argv: list[str] | None = None) -> None:
     task = PointerChase(PointerChaseConfig(**task_kw))
     t0 = time.perf_counter()
 
-    class Logged(Trainer):
-        def _evaluate(self):
-            super()._evaluate()
-            rec = self.result.evals[-1]
-            last = self.result.history[-1] if self.result.history else {}
-            losses = {k: round(v, 4) for k, v in last.items() if k in ("cont", "out", "stop", "diff")}
-            hops = {k: round(v, 2) for k, v in rec["by_hops"].items()}
-            print(f"step {rec['step']:5d}  accuracy {rec['accuracy']:.3f}  by hops {hops}  "
-                  f"{time.perf_counter() - t0:6.0f} s  {losses}", flush=True)
+    def show(trainer) -> None:
+        rec = trainer.result.evals[-1]
+        last = trainer.result.history[-1] if trainer.result.history else {}
+        losses = {k: round(v, 4) for k, v in last.items() if k in ("cont", "out", "stop", "diff")}
+        hops = {k: round(v, 2) for k, v in rec["by_hops"].items()}
+        print(f"step {rec['step']:5d}  accuracy {rec['accuracy']:.3f}  by hops {hops}  "
+              f"{time.perf_counter() - t0:6.0f} s  {losses}", flush=True)
 
-    runs.Trainer = Logged            # runs.train builds its Trainer through this name
-    try:
-        runs.train("pointer-chase", args.variant, args.seed, None, steps=args.steps, progress=False,
-                   task=task, eval_n=args.n, eval_every=args.every, model_overrides=model_kw, **train_kw)
-    finally:
-        runs.Trainer = Trainer
+    runs.train("pointer-chase", args.variant, args.seed, None, steps=args.steps, progress=False,
+               task=task, eval_n=args.n, eval_every=args.every, model_overrides=model_kw,
+               on_eval=show, **train_kw)
 
 
 if __name__ == "__main__":

@@ -38,10 +38,3 @@ def test_curve_fields_are_typed_and_bad_ones_named():
     with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V, got 'x.grid=3'"):
         curve.parse_fields(["x.grid=3"])
 
-
-def test_curve_leaves_runs_as_it_found_it():
-    from unildr_lab import runs
-    from unildr_lab.train import Trainer
-    load_curve().main(["--steps", "1", "--every", "1", "--n", "2", "m.hidden_size=32", "m.num_layers=1",
-                       "m.num_heads=2", "r.batch_size=2"])
-    assert runs.Trainer is Trainer

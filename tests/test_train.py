@@ -180,6 +180,12 @@ def test_load_run_names_a_config_without_a_task_or_with_an_unknown_task_field(tm
         runs.load_run(tmp_path)
 
 
+def test_on_eval_sees_each_periodic_evaluation():
+    seen = []
+    run(None, steps=4, eval_n=2, eval_every=2, on_eval=lambda t: seen.append(dict(t.result.evals[-1])))
+    assert [r["step"] for r in seen] == [2, 4] and all("accuracy" in r for r in seen)
+
+
 def test_history_logs_every_log_every_steps_and_the_last(tmp_path):
     run(tmp_path, log_every=4)
     hist = json.loads((tmp_path / "metrics.json").read_text())["history"]

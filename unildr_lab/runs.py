@@ -9,7 +9,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from .checkpoint import load_model, write_json
+from .checkpoint import CheckpointError, load_model, write_json
 from .config import UniLaDiRConfig
 from .model import UniLaDiR
 from .tasks import get_task
@@ -54,11 +54,12 @@ def backbone_fields(backbone: str, janus_path: str | None) -> dict:
 def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int | None = None,
           backbone: str = "tiny", resume: bool = False, progress: bool = True,
           eval_n: int = 0, stop_at: int | None = None, task=None, janus_path: str | None = None,
-          model_overrides: dict | None = None, **train_overrides):
+          model_overrides: dict | None = None, on_eval=None, **train_overrides):
     """Train one run; writes ``out/{model.safetensors, config.json, metrics.json}``. Returns the model.
 
     ``model_overrides`` replaces fields of the task's model preset (e.g. a smaller width in
-    tests); ``train_overrides`` fields of its :class:`TrainConfig` preset.
+    tests); ``train_overrides`` fields of its :class:`TrainConfig` preset; ``on_eval(trainer)``
+    is called after each periodic evaluation.
     """
     import torch
 
@@ -74,7 +75,7 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None
     trainer = Trainer(model, tcfg, batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
                       loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
-                      eval_fn=eval_fn, on_step=stage_switch(tcfg.steps),
+                      eval_fn=eval_fn, on_step=stage_switch(tcfg.steps), on_eval=on_eval,
                       extra_config={"task": task.name, "variant": variant, "seed": seed,
                                     "task_config": asdict(task.cfg)})
     t0 = time.perf_counter()
@@ -93,8 +94,6 @@ def _summary(metrics: dict) -> dict:
 
 def load_run(folder: Path):
     """``(model, task, config_json)`` of a checkpoint folder written by :func:`train`."""
-    from .checkpoint import CheckpointError
-
     model, cfg_json = load_model(folder)
     where = Path(folder) / "config.json"
     if "task" not in cfg_json:

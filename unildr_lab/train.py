@@ -91,12 +91,14 @@ def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict, meta: dict) -> No
 class Trainer:
     def __init__(self, model: torch.nn.Module, cfg: TrainConfig, batch_fn: Callable,
                  loss_fn: Callable, out: Path | None = None, eval_fn: Callable | None = None,
-                 extra_config: dict | None = None, on_step: Callable | None = None):
+                 extra_config: dict | None = None, on_step: Callable | None = None,
+                 on_eval: Callable | None = None):
         self.model, self.cfg = model, cfg
         self.batch_fn, self.loss_fn, self.eval_fn = batch_fn, loss_fn, eval_fn
         self.out = Path(out) if out is not None else None
         self.extra_config = {"train": asdict(cfg), **(extra_config or {})}
         self.on_step = on_step
+        self.on_eval = on_eval          # on_eval(trainer) after each evaluation (e.g. to print it)
         params = [p for p in model.parameters() if p.requires_grad]
         self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
                                      betas=(0.9, 0.95))
@@ -175,4 +177,6 @@ class Trainer:
         self.model.eval()
         rec = {"step": self.result.step, **self.eval_fn(self.model)}
         self.result.evals.append(rec)
+        if self.on_eval is not None:
+            self.on_eval(self)
         self.model.train()

@@ -322,3 +322,9 @@ def test_memoised_encoder_outputs_are_exact_copies(task):
     assert torch.equal(enc(img), first) and torch.equal(enc.pooled(img), enc.pooled(img))
     fresh = FrozenPatchEncoder(task.cfg)
     assert torch.equal(fresh._encode(img), first) and torch.equal(fresh._pool(img), enc.pooled(img))
+
+
+def test_the_encoder_refuses_images_that_are_not_uint8(task):
+    img = render(task.cfg, task.sample(1, seed=4)[0].meta["puzzle"])
+    with pytest.raises(ValueError, match="image must be uint8 RGB, got dtype float32"):
+        task.encoder(img.astype(np.float32))

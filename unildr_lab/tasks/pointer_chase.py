@@ -210,7 +210,9 @@ class FrozenPatchEncoder:
         G, P = self.cfg.grid, self.cfg.cell_px
         if image.shape != (G * P, G * P, 3):
             raise ValueError(f"image must be ({G * P}, {G * P}, 3), got {image.shape}")
-        key = (kind, np.ascontiguousarray(image, dtype=np.uint8).tobytes())
+        if image.dtype != np.uint8:          # the memo key is the raw bytes: one pixel format only
+            raise ValueError(f"image must be uint8 RGB, got dtype {image.dtype}")
+        key = (kind, np.ascontiguousarray(image).tobytes())
         out = self._memo.get(key)
         if out is None:
             out = fn(image)
@@ -219,19 +221,28 @@ class FrozenPatchEncoder:
             self._memo[key] = out
         return out.clone()
 
-    def _encode(self, image: np.ndarray) -> Tensor:
+    def _cells(self, image: np.ndarray) -> Tensor:
+        """The image cut into its cells, (G*G, P, P, 3) float, row-major."""
         G, P = self.cfg.grid, self.cfg.cell_px
         cells = torch.from_numpy(np.ascontiguousarray(image)).float()
-        cells = cells.reshape(G, P, G, P, 3).permute(0, 2, 1, 3, 4).reshape(G * G, P, P, 3)
+        return cells.reshape(G, P, G, P, 3).permute(0, 2, 1, 3, 4).reshape(G * G, P, P, 3)
+
+    @staticmethod
+    def _shown(cells: Tensor) -> Tensor:
+        """Which cells are not greyed out, from a background pixel: (G*G,) bool."""
+        return ~(cells[:, 2, -3] == DIM).all(-1)
+
+    def _encode(self, image: np.ndarray) -> Tensor:
+        G = self.cfg.grid
+        cells = self._cells(image)                                                # (G*G, P, P, 3)
         bg = cells[:, 2, -3]                                                      # a background pixel
-        dim = (bg == DIM).all(-1, keepdim=True)                                   # (G*G, 1) greyed out
         colour = torch.cdist(bg, self.palette).argmin(-1)                         # (G*G,)
         white = (cells == 255).all(-1)                                            # (G*G, P, P)
         target = torch.stack((white[:, 0, :G].float().argmax(-1),
                               white[:, 1, :G].float().argmax(-1)), -1)                   # (G*G, 2)
         own = torch.stack(torch.meshgrid(torch.arange(G), torch.arange(G), indexing="ij"), -1).reshape(-1, 2)
         lit = white[:, -1, :].all(-1).float()[:, None]                            # highlighted?
-        seen = (~dim).float()                                     # a dimmed cell shows nothing
+        seen = self._shown(cells).float()[:, None]                # a dimmed cell shows nothing
         feats = torch.cat((torch.nn.functional.one_hot(colour, self.cfg.n_colours).float() * seen,
                            self.code(target) * seen, self.code(own), lit), dim=-1)  # (G*G, raw)
         return feats @ self.rotation
@@ -244,9 +255,7 @@ class FrozenPatchEncoder:
 
     def _pool(self, image: np.ndarray) -> Tensor:
         tokens = self(image)                                                      # (G*G, F)
-        G, P = self.cfg.grid, self.cfg.cell_px
-        cells = torch.from_numpy(np.ascontiguousarray(image)).reshape(G, P, G, P, 3)
-        seen = ~(cells[:, 2, :, -3] == DIM).all(-1).reshape(-1)                   # (G*G,)
+        seen = self._shown(self._cells(image))                                    # (G*G,)
         if not bool(seen.any()):
             raise ValueError("pooled(): every cell of the image is greyed out")
         return tokens[seen].mean(0, keepdim=True)
