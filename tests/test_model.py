@@ -110,6 +110,29 @@ def test_gradients_reach_the_encoder_from_continuation_not_from_diffusion():
     assert float(g_w.abs().sum()) > 0
 
 
+def test_latent_noise_perturbs_only_what_the_continuation_pass_reads_in_training():
+    data = batch((2, 3, 1))
+    plain, noisy = model_for(), model_for(latent_noise=0.5)
+    torch.manual_seed(7)
+    a = plain.loss(data)
+    torch.manual_seed(7)
+    b = noisy.loss(data)
+    assert a.cont.item() != b.cont.item() and a.out.item() != b.out.item()     # pass 2 reads z* + noise
+    z = plain.encode(data)
+    xs = plain._x_embeds(data)
+    torch.manual_seed(3)
+    d_plain = plain._diffusion(data, z, xs)
+    torch.manual_seed(3)
+    d_noisy = noisy._diffusion(data, noisy.encode(data), noisy._x_embeds(data))
+    torch.testing.assert_close(d_plain, d_noisy, rtol=0, atol=0)                # pass 3 reads sg(z*)
+    plain.eval(), noisy.eval()
+    torch.manual_seed(7)
+    a = plain.loss(data)
+    torch.manual_seed(7)
+    b = noisy.loss(data)
+    torch.testing.assert_close(a.total, b.total, rtol=0, atol=0)                # never outside training
+
+
 def test_encoding_is_independent_of_packing():
     model = model_for().eval()
     data = batch((3, 0, 2, 4, 1), seed=3)

@@ -42,6 +42,7 @@ class UniLaDiRConfig:
     n_query: int = 4                  # thought tokens per block (paper: 4)
     d_latent: int = 512               # width of a thought token (paper: 512)
     latent_norm: bool = True          # z* = LayerNorm(W_out h): unit-scale tokens for the flow
+    latent_noise: float = 0.0         # training only: std of noise on z* where pass 2 reads it
     max_blocks: int = 8
     # the method and its ablations (SPEC §3.4); each field selects a small strategy
     reasoning: bool = True            # False = the `direct` baseline (K = 0)
@@ -79,7 +80,7 @@ class UniLaDiRConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"UniLaDiRConfig.{name} must be a positive integer, got {v!r}")
-        for name in ("lambda_y", "lambda_diff", "lambda_stop"):
+        for name in ("lambda_y", "lambda_diff", "lambda_stop", "latent_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"UniLaDiRConfig.{name} must be >= 0")
         for m, width in self.feature_dims.items():

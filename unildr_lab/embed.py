@@ -110,6 +110,20 @@ class Embedder(nn.Module):
         return (self.target_queries[modality][:length] + f.kind_vec("target")
                 + f.modality.weight[MODALITIES.index(modality)])
 
+    def target_placeholders_many(self, modality: str, lengths: list[int]) -> Tensor:
+        """The placeholders of many target streams of ``modality``, back to back: (sum lengths, D)."""
+        if max(lengths) > self.cfg.max_target_tokens:
+            raise ValueError(f"a {modality} target of {max(lengths)} tokens is longer than "
+                             f"max_target_tokens={self.cfg.max_target_tokens}")
+        table = self.target_placeholders(modality, self.cfg.max_target_tokens)   # (T_max, D)
+        idx = torch.cat([torch.arange(n) for n in lengths]).to(table.device)
+        return table[idx]
+
+    def text_streams(self, ids: list[Tensor], kind: str) -> Tensor:
+        """:meth:`text_stream` of many label sequences in one embedding call: (sum T_j, D)."""
+        shifted = torch.cat([torch.cat((u.new_full((1,), SOT), u[:-1])) for u in ids])
+        return self.features.embed("text", shifted) + self.features.kind_vec(kind)
+
     def text_stream(self, ids: Tensor, kind: str) -> Tensor:
         """Teacher-forced text stream: inputs ``[<sot>, u_1 .. u_{T-1}]`` for labels ``u_1..u_T``. (T, D)"""
         shifted = torch.cat((ids.new_full((1,), SOT), ids[:-1]))

@@ -40,34 +40,30 @@ class EncoderPath(nn.Module):
         return F.layer_norm(z, z.shape[-1:]) if self.cfg.latent_norm else z
 
     def forward(self, jobs: list[tuple[int, list[int], list]], backbone: nn.Module,
-                features: FeatureEmbed) -> list[tuple[int, int, Tensor]]:
-        """Encode ``jobs = [(b, step_indices, steps)]``; returns ``[(b, i, z_i* (Q, d))]``."""
+                features: FeatureEmbed) -> tuple[list[tuple[int, int]], Tensor]:
+        """Encode ``jobs = [(b, step_indices, steps)]``; returns ``(where, z)``: z (N, Q, d) holds
+        z_i* of step i of example b at row n for ``where[n] = (b, i)``."""
         backbone = self.own_backbone if self.own_backbone is not None else backbone
         features = self.own_features if self.own_features is not None else features
         layouts = [latent_encoding_mask([s.features.shape[0] for s in steps], self.cfg.n_query)
                    for _, _, steps in jobs]
         canvas = Canvas(layouts, self.cfg.hidden_size, self.query)
         items = [(s.modality, s.features) for _, _, steps in jobs for s in steps]
-        teacher = iter(features.embed_many(items, "teacher"))
-        q = self.query + features.kind_vec("query")                                  # (Q, D)
-        gather = []
+        teacher_at, query_at = [], []
         for b, (_, segs) in enumerate(layouts):
             for seg in segs:
-                if seg.kind == "teacher":
-                    canvas.put(b, seg, next(teacher))
-                else:
-                    canvas.put(b, seg, q)
-                    gather.append(canvas.flat(b, seg.start, seg.length))
+                (teacher_at if seg.kind == "teacher" else query_at).append((b, seg.start, seg.length))
+        Q, D = self.cfg.n_query, self.cfg.hidden_size
+        q = self.query + features.kind_vec("query")                                  # (Q, D)
+        canvas.put_spans(teacher_at, torch.cat(features.embed_many(items, "teacher")))
+        canvas.put_spans(query_at, q.expand(len(query_at), Q, D).reshape(-1, D))
         p = canvas.build()
         h = backbone(p.embeds, p.mask, p.positions)                                  # (B, L, D)
-        hq = h.reshape(-1, h.shape[-1])[torch.stack(gather).to(h.device)]             # (N, Q, D)
+        rows = [r for b, start, n in query_at for r in canvas.flat(b, start, n)]
+        hq = h.reshape(-1, D)[torch.tensor(rows, device=h.device).view(-1, Q)]        # (N, Q, D)
         z = self.project(hq)                                                          # (N, Q, d)
-        out, n = [], 0
-        for b, idx, _ in jobs:
-            for i in idx:
-                out.append((b, i, z[n]))
-                n += 1
-        return out
+        where = [(b, i) for b, idx, _ in jobs for i in idx]
+        return where, z
 
 
 class LatentEncoder(nn.Module):
@@ -92,7 +88,8 @@ class LatentEncoder(nn.Module):
         """z* of every example: a list of (K_b, Q, d_latent) (K_b may be 0)."""
         cfg = self.cfg
         like = next(self.parameters())
-        z: list[list[Tensor | None]] = [[None] * ex.n_steps for ex in examples]
+        where: list[tuple[int, int]] = []      # (b, i) of each row of the blocks below
+        blocks: list[Tensor] = []
         for g, path in self.paths.items():
             jobs = []
             for b, ex in enumerate(examples):
@@ -101,15 +98,18 @@ class LatentEncoder(nn.Module):
                     jobs.append((b, idx, [ex.steps[i] for i in idx]))
             if not jobs:
                 continue
-            if cfg.latent_target == "frozen":
-                with torch.no_grad():
-                    res = path(jobs, backbone, features)
-            else:
-                res = path(jobs, backbone, features)
-            for b, i, zi in res:
-                z[b][i] = zi
-        empty = like.new_zeros(0, cfg.n_query, cfg.d_latent)
-        return [torch.stack(zs) if zs else empty for zs in z]   # type: ignore[arg-type]
+            with torch.set_grad_enabled(torch.is_grad_enabled() and cfg.latent_target != "frozen"):
+                w, zg = path(jobs, backbone, features)
+            where += w
+            blocks.append(zg)
+        Ks = [ex.n_steps for ex in examples]
+        if not blocks:
+            return [like.new_zeros(0, cfg.n_query, cfg.d_latent) for _ in examples]
+        # rows in example-major, step order; then one split into per-example views
+        rank = {bi: n for n, bi in enumerate(where)}
+        order = [rank[(b, i)] for b, K in enumerate(Ks) for i in range(K)]
+        z = torch.cat(blocks)[torch.tensor(order, device=like.device)]               # (sum K, Q, d)
+        return list(z.split(Ks))
 
     def frozen_copy(self, backbone: nn.Module, features: FeatureEmbed) -> LatentEncoder:
         """A fixed snapshot in which every path owns copies of what it used (separate-stage)."""

@@ -177,37 +177,69 @@ class UniLaDiR(nn.Module):
             eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
             act_in = self.embed.actions(flow.interpolate(eps, a, t), t)           # (B, H, D)
             act_v = flow.velocity_target(eps, a)                                  # (B, H, A)
-        for b, (ex, z, x) in enumerate(zip(examples, z_star, xs, strict=True)):
-            segs = layouts[b][1]
-            clean = self.embed.block(z, "clean") if z.shape[0] else None       # (K, Q, D)
+        # Walk the layouts once, collecting where each source goes; then embed each source in
+        # one call and place it in one piece (per-segment slices would cost a node each).
+        x_at, clean_at, clean_src, text_at, text_ids, out_at, out_ids = [], [], [], [], [], [], []
+        holders: dict[str, tuple[list, list[int]]] = {}       # modality -> (spans, lengths)
+        ctx_at, ctx_pieces, act_at = [], [], []
+        n0 = 0
+        for b, (ex, z) in enumerate(zip(examples, z_star, strict=True)):
+            K = z.shape[0]
             ts = iter(tsteps[b])
-            for seg in segs:
+            for seg in layouts[b][1]:
+                span = (b, seg.start, seg.length)
                 if seg.kind == "input":
-                    canvas.put(b, seg, x)
+                    x_at.append(span)
                     if cfg.reasoning:
-                        g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(z.shape[0] > 0))
+                        g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(K > 0))
                 elif seg.kind == "clean":
-                    canvas.put(b, seg, clean[seg.step - 1])
-                    g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(seg.step < z.shape[0]))
+                    clean_at.append(span)
+                    clean_src.append(n0 + seg.step - 1)
+                    g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(seg.step < K))
                 elif seg.kind == "target":
                     step = ex.steps[next(ts)]
                     if seg.text:
-                        canvas.put(b, seg, self.embed.text_stream(step.gt, "target"))
-                        g.add("text_target", canvas.flat(b, seg.start, seg.length), step.gt)
+                        text_at.append(span)
+                        text_ids.append(step.gt)
+                        g.add("text_target", canvas.flat(*span), step.gt)
                     else:
-                        canvas.put(b, seg, self.embed.target_placeholders(step.modality, seg.length))
-                        g.add("target:" + step.modality, canvas.flat(b, seg.start, seg.length),
-                              step.gt)
-                else:  # output y
-                    if cfg.output == "text":
-                        labels = torch.cat((ex.output.data, ex.output.data.new_full((1,), EOT)))
-                        canvas.put(b, seg, self.embed.text_stream(labels, "output"))
-                        g.add("answer", canvas.flat(b, seg.start, seg.length), labels)
-                    else:
-                        ctx = self.context_embeds(ex)                               # (C, D)
-                        canvas.put(b, seg, torch.cat((ctx, act_in[b])), expert=1)
-                        g.add("action", canvas.flat(b, seg.start + ctx.shape[0], cfg.action_horizon),
-                              act_v[b])
+                        spans, lengths = holders.setdefault(step.modality, ([], []))
+                        spans.append(span)
+                        lengths.append(seg.length)
+                        g.add("target:" + step.modality, canvas.flat(*span), step.gt)
+                elif cfg.output == "text":       # output y: the answer, then <eot>
+                    labels = torch.cat((ex.output.data, ex.output.data.new_full((1,), EOT)))
+                    out_at.append(span)
+                    out_ids.append(labels)
+                    g.add("answer", canvas.flat(*span), labels)
+                else:                            # output y: context, then the noisy action chunk
+                    C = sum(p.data.shape[0] for p in ex.output_context)
+                    if C:
+                        ctx_at.append((b, seg.start, C))
+                        ctx_pieces.extend(ex.output_context)
+                    act_at.append((b, seg.start + C, cfg.action_horizon))
+                    g.add("action", canvas.flat(*act_at[-1]), act_v[b])
+            n0 += K
+        if len(x_at) != len(examples):
+            raise AssertionError("every continuation layout has exactly one input segment")
+        canvas.put_spans(x_at, torch.cat(xs))
+        if clean_at:
+            z = torch.cat(z_star)                                                    # (N, Q, d)
+            if self.training and cfg.latent_noise:   # decoders that tolerate generated chains
+                z = z + cfg.latent_noise * torch.randn_like(z)
+            clean = self.embed.block(z, "clean")                                     # (N, Q, D)
+            canvas.put_spans(clean_at, clean[torch.tensor(clean_src)].reshape(-1, cfg.hidden_size))
+        if text_at:
+            canvas.put_spans(text_at, self.embed.text_streams(text_ids, "target"))
+        for modality, (spans, lengths) in holders.items():
+            canvas.put_spans(spans, self.embed.target_placeholders_many(modality, lengths))
+        if out_at:
+            canvas.put_spans(out_at, self.embed.text_streams(out_ids, "output"))
+        if ctx_at:
+            ctx = torch.cat(self.embed.features.pieces(ctx_pieces, kind="output"))
+            canvas.put_spans(ctx_at, ctx, expert=1)
+        if act_at:
+            canvas.put_spans(act_at, act_in.reshape(-1, cfg.hidden_size), expert=1)
         h = self._run(canvas.build())
         heads = self.heads
         total, count = h.new_zeros(()), 0
@@ -246,19 +278,21 @@ class UniLaDiR(nn.Module):
         clean = self.embed.block(z_all.detach(), "clean")                    # (N, Q, D)
         layouts = [diffusion_mask(x.shape[0], cfg.n_query, K) for x, K in zip(xs, Ks, strict=True)]
         canvas = Canvas(layouts, cfg.hidden_size, self.embed.latent_in.weight)
-        rows, n0 = [], 0
+        spans: dict[str, list] = {"input": [], "noisy": [], "clean": []}
+        src: dict[str, list[int]] = {"noisy": [], "clean": []}     # index into the (N, ...) blocks
+        n0 = 0
         for b, (_, segs) in enumerate(layouts):
             for seg in segs:
-                if seg.kind == "input":
-                    canvas.put(b, seg, xs[b])
-                elif seg.kind == "noisy":
-                    canvas.put(b, seg, noisy[n0 + seg.step - 1])
-                    rows.append(canvas.flat(b, seg.start, seg.length))
-                else:
-                    canvas.put(b, seg, clean[n0 + seg.step - 1])
+                spans[seg.kind].append((b, seg.start, seg.length))
+                if seg.kind != "input":
+                    src[seg.kind].append(n0 + seg.step - 1)
             n0 += Ks[b]
+        canvas.put_spans(spans["input"], torch.cat(xs))
+        for kind, blocks in (("noisy", noisy), ("clean", clean)):
+            canvas.put_spans(spans[kind], blocks[torch.tensor(src[kind])].reshape(-1, cfg.hidden_size))
         h = self._run(canvas.build())
-        pred = self.heads.velocity(h[torch.stack(rows).to(h.device)])           # (N, Q, d)
+        rows = [r for b, start, n in spans["noisy"] for r in canvas.flat(b, start, n)]
+        pred = self.heads.velocity(h[torch.tensor(rows, device=h.device).view(-1, cfg.n_query)])
         return self.generator.loss(pred, nb.target)
 
     # --- the joint objective -------------------------------------------------------------
@@ -293,10 +327,10 @@ class _Gather:
     """Flat row indices and labels of each loss, collected while the canvas is filled."""
 
     def __init__(self):
-        self._idx: dict[str, list[Tensor]] = {}
+        self._idx: dict[str, list[range]] = {}
         self._lab: dict[str, list] = {}
 
-    def add(self, key: str, rows: Tensor, label) -> None:
+    def add(self, key: str, rows: range, label) -> None:
         self._idx.setdefault(key, []).append(rows)
         self._lab.setdefault(key, []).append(label)
 
@@ -307,7 +341,7 @@ class _Gather:
         return sorted(k for k in self._idx if k.startswith(prefix))
 
     def get(self, key: str, device) -> tuple[Tensor, Tensor]:
-        idx = torch.cat(self._idx[key]).to(device)
+        idx = torch.tensor([r for rows in self._idx[key] for r in rows], dtype=torch.long, device=device)
         labs = self._lab[key]
         if isinstance(labs[0], int):
             lab = torch.tensor(labs, dtype=torch.long)

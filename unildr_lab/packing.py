@@ -42,27 +42,39 @@ class Canvas:
         self.B = len(layouts)
         self.D = hidden
         self.like = like
-        self._rows: list[Tensor] = []
+        self._rows: list[int] = []
         self._parts: list[Tensor] = []
         self.experts = torch.zeros(self.B, self.L, dtype=torch.long)
 
-    def flat(self, b: int, start: int, n: int) -> Tensor:
-        """Flat indices ``b * L + start + arange(n)`` into a ``(B * L, ...)`` view."""
-        return torch.arange(b * self.L + start, b * self.L + start + n)
+    def flat(self, b: int, start: int, n: int) -> range:
+        """Flat row indices ``b * L + start + arange(n)`` into a ``(B * L, ...)`` view."""
+        return range(b * self.L + start, b * self.L + start + n)
 
     def put(self, b: int, seg: Segment, emb: Tensor, expert: int = 0) -> None:
+        """Place ``emb`` (seg.length, D) on segment ``seg`` of example ``b``."""
         if emb.shape != (seg.length, self.D):
             raise ValueError(f"embedding of {seg.kind} segment has shape {tuple(emb.shape)}, "
                              f"expected ({seg.length}, {self.D})")
-        self._rows.append(self.flat(b, seg.start, seg.length))
+        self.put_spans([(b, seg.start, seg.length)], emb, expert)
+
+    def put_spans(self, spans: list[tuple[int, int, int]], emb: Tensor, expert: int = 0) -> None:
+        """Place many pieces at once: ``emb`` (sum n, D) holds the pieces of ``spans = [(b, start, n)]``
+        back to back. One placement per source tensor keeps the backward graph to one node
+        (slicing a piece out of a large tensor per segment costs a full-size zero gradient each)."""
+        total = sum(n for _, _, n in spans)
+        if emb.shape != (total, self.D):
+            raise ValueError(f"embeddings of {len(spans)} pieces have shape {tuple(emb.shape)}, "
+                             f"expected ({total}, {self.D})")
+        for b, start, n in spans:
+            self._rows.extend(self.flat(b, start, n))
+            if expert:
+                self.experts[b, start: start + n] = expert
         self._parts.append(emb)
-        if expert:
-            self.experts[b, seg.slice] = expert
 
     def build(self) -> Packed:
         flat = self.like.new_zeros(self.B * self.L, self.D)
-        flat = flat.index_copy(0, torch.cat(self._rows).to(flat.device),
-                               torch.cat(self._parts).to(flat.dtype))
+        rows = torch.tensor(self._rows, dtype=torch.long, device=flat.device)
+        flat = flat.index_copy(0, rows, torch.cat(self._parts).to(flat.dtype))
         mask, valid = pad_masks(self.masks)
         positions = torch.zeros(self.B, self.L, dtype=torch.long)
         for b, segs in enumerate(self.segments):

@@ -40,6 +40,8 @@ def reference_loss(model: UniLaDiR, examples: list[Example], diffusion: bool = T
     cfg = model.cfg
     if cfg.latent_target != "cont":
         raise ValueError(f"reference_loss supports latent_target='cont', got {cfg.latent_target!r}")
+    if cfg.latent_noise and model.training:
+        raise ValueError("reference_loss does not draw the training noise of latent_noise > 0")
     if validate:
         model.validate(examples)
     z_star = reference_encode(model, examples)
@@ -66,7 +68,8 @@ def reference_encode(model: UniLaDiR, examples: list[Example]) -> list[Tensor]:
             if not jobs:
                 continue
             with torch.set_grad_enabled(torch.is_grad_enabled() and not fixed):
-                for b, j, zi in path(jobs, model.backbone, model.embed.features):
+                where, zs = path(jobs, model.backbone, model.embed.features)
+                for (b, j), zi in zip(where, zs, strict=True):
                     z[b][j] = zi                                                  # (Q, d)
     empty = model.embed.latent_in.weight.new_zeros(0, cfg.n_query, cfg.d_latent)
     return [torch.stack(zs) if zs else empty for zs in z]                       # type: ignore[arg-type]

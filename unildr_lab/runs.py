@@ -70,6 +70,9 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     if hasattr(task, "for_config"):     # e.g. tabletop: `direct` reads x at decision time
         task = task.for_config(cfg)
     model = UniLaDiR(cfg)
+    if backbone in ("janus", "janus-tiny") and not resume:   # the words as Janus knows them
+        from .backbones.janus_text import init_text_from_janus, janus_token_ids
+        init_text_from_janus(model, task.vocab, janus_token_ids(model, task.vocab, cfg.janus_path))
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
     eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None

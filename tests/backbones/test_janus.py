@@ -455,3 +455,41 @@ def test_a_local_checkpoint_loads_from_safetensors_only(tmp_path):
     torch.save(src.state_dict(), tmp_path / "bin" / "pytorch_model.bin")
     with pytest.raises(BackboneError, match="could not load Janus weights"):
         load_janus(tmp_path / "bin")
+
+
+def test_kit_words_start_from_janus_rows():
+    from unildr_lab.backbones.janus_text import identity_token_ids, init_text_from_janus, tokenizer_token_ids
+    from unildr_lab.vocab import Vocab
+    vocab = Vocab(["red", "blue", "at"])
+    torch.manual_seed(0)
+    model = UniLaDiR(config(vocab_size=len(vocab)))
+    E, W = model.backbone.embed_tokens.weight, model.backbone.lm_head.weight
+    before = model.embed.features.token.weight.detach().clone()
+    ids = identity_token_ids(vocab, model.backbone.vocab_size)
+    assert init_text_from_janus(model, vocab, ids) == 3
+    red = vocab.stoi["red"]
+    torch.testing.assert_close(model.embed.features.token.weight[red], E[red])
+    torch.testing.assert_close(model.heads.lm.weight[red], W[red])
+    torch.testing.assert_close(model.embed.features.token.weight[:5], before[:5])   # specials kept
+    # a tokenizer that splits words into two tokens: the rows are the means
+    fake = {" red": [5, 7], " blue": [3], " at": [6, 2]}
+    ids = tokenizer_token_ids(vocab, fake.__getitem__, model.backbone.vocab_size)
+    init_text_from_janus(model, vocab, ids)
+    torch.testing.assert_close(model.embed.features.token.weight[red], E[[5, 7]].mean(0))
+    torch.testing.assert_close(model.heads.lm.weight[red], W[[5, 7]].mean(0))
+    with pytest.raises(BackboneError, match="outside the model's vocabulary"):
+        tokenizer_token_ids(vocab, lambda text: [10_000], model.backbone.vocab_size)
+    with pytest.raises(BackboneError, match="no token for the word"):
+        tokenizer_token_ids(vocab, lambda text: [], model.backbone.vocab_size)
+    with pytest.raises(BackboneError, match="raise its vocab_size"):
+        identity_token_ids(Vocab([f"w{i}" for i in range(100)]), model.backbone.vocab_size)
+
+
+def test_runs_train_on_janus_tiny_starts_the_words_from_janus(tmp_path):
+    from unildr_lab import runs
+    model = runs.train("pointer-chase", "unildr", seed=0, out=None, steps=1, backbone="janus-tiny",
+                       progress=False, batch_size=2, lr=0.0,
+                       model_overrides=dict(hidden_size=32, num_layers=1, num_heads=4))
+    E = model.backbone.embed_tokens.weight
+    word = 7                                      # a task word (ids 0-4 are the specials)
+    torch.testing.assert_close(model.embed.features.token.weight[word], E[word])

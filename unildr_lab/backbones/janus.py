@@ -13,11 +13,11 @@
 * ``embed_tokens`` / :meth:`embed_text` and ``lm_head`` / :meth:`lm_logits`: Janus's vocabulary
   (102 400 tokens), frozen by default.
 
-How the kit would use the last two (not wired in yet): ``Embedder.features.token`` becomes
-``embed_tokens`` and ``Heads.lm`` becomes ``lm_head`` (``cfg.vocab_size = backbone.vocab_size``,
-text encoded by Janus's tokenizer, ``<bot>``/``<eot>``/``<sot>`` mapped to reserved ids), and
-image pieces/steps come from ``image_encoder`` (``feature_dims["image"] = D``, i.e. an adapter
-``D -> D`` or the identity); unfreeze them with ``requires_grad_(True)`` to fine-tune.
+How the kit uses the last two: ``runs.train`` on a Janus backbone initialises the kit's
+word-level token embedding and LM head from ``embed_tokens`` / ``lm_head`` (each word's row is
+the mean of the rows of its Janus tokens; :mod:`.janus_text`), so layouts and checkpoints stay
+the kit's. ``image_encoder`` gives SigLIP tokens already in width D for images a task or a
+Zebra-CoT chain brings as pixels; the toy tasks keep their own frozen encoders.
 
 Traps of transformers 5.27 this file guards against (tests: tests/backbones/test_janus.py):
 
@@ -146,7 +146,7 @@ class JanusBackbone(nn.Module):
         if self.lm_head.weight is self.embed_tokens.weight:
             # a tied head would make the kit's safetensors checkpoints fail (shared tensors)
             self.lm_head.weight = nn.Parameter(self.lm_head.weight.detach().clone())
-        self.embed_tokens.requires_grad_(False)                          # unused by the kit so far
+        self.embed_tokens.requires_grad_(False)          # read once, to initialise the kit's rows
         self.lm_head.requires_grad_(False)
 
     # --- Janus's vocabulary and images -----------------------------------------------------

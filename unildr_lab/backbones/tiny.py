@@ -98,22 +98,33 @@ class Expert(nn.Module):
         return self.down(F.silu(gu[..., :M]) * gu[..., M:])
 
 
-def _route(x: Tensor, expert_ids: Tensor | None, n: int, fn) -> Tensor:
-    """Apply ``fn(e, tokens)`` to the tokens of each expert e; x (B, L, *) -> (B, L, *')."""
-    if n == 1 or expert_ids is None:
-        return fn(0, x)
-    flat = x.reshape(-1, x.shape[-1])                       # (B*L, D)
-    ids = expert_ids.reshape(-1)
-    out = None
-    for e in range(n):
-        sel = (ids == e).nonzero(as_tuple=True)[0]
-        if sel.numel() == 0:
-            continue
-        y = fn(e, flat[sel])
-        if out is None:
-            out = flat.new_zeros(flat.shape[0], y.shape[-1])
-        out[sel] = y
-    return out.reshape(*x.shape[:-1], -1)
+class Routing:
+    """The tokens of a mixture of transformers grouped by expert, once per forward.
+
+    In grouped order the tokens of expert e are one contiguous run of rows, so each expert's
+    weights apply to one ``split`` of the residual stream and the results are concatenated:
+    the backward of split / cat is a cat / split, never the full-size zero-filled gradient of
+    a gather or a scatter. Only attention needs the sequence order: q, k, v are ungrouped
+    before it and its output grouped after it. expert_ids (B, L) -> perm (N,), inv (N,), sizes.
+    """
+
+    def __init__(self, expert_ids: Tensor, n: int):
+        ids = expert_ids.reshape(-1)
+        self.perm = torch.argsort(ids, stable=True)                  # grouped row -> token
+        self.inv = torch.argsort(self.perm)                          # token -> grouped row
+        self.sizes = torch.bincount(ids, minlength=n).tolist()
+
+    def group(self, x: Tensor) -> Tensor:
+        """(B, L, C) in sequence order -> (N, C) grouped by expert."""
+        return x.reshape(-1, x.shape[-1])[self.perm]
+
+    def ungroup(self, x: Tensor, B: int, L: int) -> Tensor:
+        """(N, C) grouped by expert -> (B, L, C) in sequence order."""
+        return x[self.inv].view(B, L, -1)
+
+    def apply(self, x: Tensor, fn) -> Tensor:
+        """``fn(e, rows)`` on the grouped rows (N, C) of each expert e; (N, C')."""
+        return torch.cat([fn(e, part) for e, part in enumerate(x.split(self.sizes))])
 
 
 class Block(nn.Module):
@@ -123,12 +134,16 @@ class Block(nn.Module):
         self.experts = nn.ModuleList(Expert(cfg) for _ in range(cfg.n_experts))
 
     def forward(self, x: Tensor, bias: Tensor | None, angles: tuple[Tensor, Tensor],
-                expert_ids: Tensor | None,
-                past: tuple[Tensor, Tensor] | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        B, L, D = x.shape
+                routing: Routing | None, past: tuple[Tensor, Tensor] | None,
+                shape: tuple[int, int]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """x (B, L, D), or (B * L, D) grouped by expert with ``routing``; shape = (B, L)."""
+        (B, L), D = shape, x.shape[-1]
         H = self.cfg.num_heads
-        n = self.cfg.n_experts
-        qkv = _route(x, expert_ids, n, lambda e, t: self.experts[e].qkv(self.experts[e].norm1(t)))
+        E = self.experts
+        if routing is None:
+            qkv = E[0].qkv(E[0].norm1(x))                                    # (B, L, 3D)
+        else:
+            qkv = routing.ungroup(routing.apply(x, lambda e, t: E[e].qkv(E[e].norm1(t))), B, L)
         qkv = qkv.view(B, L, 3, H, D // H).permute(2, 0, 3, 1, 4)            # (3, B, H, L, hd)
         qk = rope(qkv[:2], *angles)                                          # q and k together
         q, k, v = qk[0], qk[1], qkv[2]                                       # each (B, H, L, hd)
@@ -138,9 +153,11 @@ class Block(nn.Module):
             bias = bias.to(q.dtype)
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)        # (B, H, L, hd)
         att = att.transpose(1, 2).reshape(B, L, D)
-        x = x + _route(att, expert_ids, n, lambda e, t: self.experts[e].proj(t))
-        x = x + _route(x, expert_ids, n, lambda e, t: self.experts[e].mlp(t))
-        return x, (k, v)
+        if routing is None:
+            x = x + E[0].proj(att)
+            return x + E[0].mlp(x), (k, v)
+        x = x + routing.apply(routing.group(att), lambda e, t: E[e].proj(t))
+        return x + routing.apply(x, lambda e, t: E[e].mlp(t)), (k, v)
 
 
 class TinyTransformer(nn.Module):
@@ -193,11 +210,18 @@ class TinyTransformer(nn.Module):
         x = inputs_embeds
         angles = self.rope_angles(positions)
         bias = attention_bias(mask, x.dtype)
+        B, L, _ = x.shape
+        grouped = self.n_experts > 1 and expert_ids is not None
+        routing = Routing(expert_ids, self.n_experts) if grouped else None
+        if routing is not None:
+            x = routing.group(x)                                             # (B * L, D)
         new_layers = []
         for i, block in enumerate(self.blocks):
             past = cache.layers[i] if cache is not None and cache.layers else None
-            x, kv = block(x, bias, angles, expert_ids, past)
+            x, kv = block(x, bias, angles, routing, past, (B, L))
             new_layers.append(kv)
         if cache is not None and update_cache:
             cache.layers = new_layers
-        return _route(x, expert_ids, self.n_experts, lambda e, t: self.norms[e](t))
+        if routing is None:
+            return self.norms[0](x)
+        return routing.ungroup(routing.apply(x, lambda e, t: self.norms[e](t)), B, L)
