@@ -6,7 +6,7 @@ Used by the ``train`` / ``evaluate`` commands, by ``reproduce`` and by the noteb
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from .checkpoint import CheckpointError, load_model, write_json
@@ -59,7 +59,10 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
 
     ``model_overrides`` replaces fields of the task's model preset (e.g. a smaller width in
     tests); ``train_overrides`` fields of its :class:`TrainConfig` preset; ``on_eval(trainer)``
-    is called after each periodic evaluation.
+    is called after each periodic evaluation. On a Janus backbone the words' embedding and
+    LM-head rows start from Janus's (:mod:`.backbones.janus_text`), and a task that takes an
+    image encoder gets the backbone's SigLIP tower (:mod:`.backbones.janus_images`; this
+    changes the ``task`` object passed in).
     """
     import torch
 
@@ -69,10 +72,16 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
                                                    **backbone_fields(backbone, janus_path)})
     if hasattr(task, "for_config"):     # e.g. tabletop: `direct` reads x at decision time
         task = task.for_config(cfg)
+    janus = backbone in ("janus", "janus-tiny")
+    if janus and hasattr(task, "use_image_encoder"):   # images as SigLIP tokens of width D
+        cfg = replace(cfg, feature_dims={**cfg.feature_dims, "image": cfg.hidden_size})
     model = UniLaDiR(cfg)
-    if backbone in ("janus", "janus-tiny") and not resume:   # the words as Janus knows them
+    if janus:
+        from .backbones.janus_images import attach_janus_images
         from .backbones.janus_text import init_text_from_janus, janus_token_ids
-        init_text_from_janus(model, task.vocab, janus_token_ids(model, task.vocab, cfg.janus_path))
+        attach_janus_images(task, model)               # note: changes the task object passed in
+        if not resume:                                 # the words as Janus knows them
+            init_text_from_janus(model, task.vocab, janus_token_ids(model, task.vocab, cfg.janus_path))
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
     eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None
@@ -105,4 +114,7 @@ def load_run(folder: Path):
         task = get_task(cfg_json["task"], **cfg_json.get("task_config", {}))
     except TypeError as err:            # a task_config field this version does not know
         raise CheckpointError(f"{where}: task_config does not fit task {cfg_json['task']!r}: {err}") from None
+    if model.cfg.backbone in ("janus", "janus-tiny"):
+        from .backbones.janus_images import attach_janus_images
+        attach_janus_images(task, model)                # the images as the run saw them
     return model, task, cfg_json

@@ -493,3 +493,31 @@ def test_runs_train_on_janus_tiny_starts_the_words_from_janus(tmp_path):
     E = model.backbone.embed_tokens.weight
     word = 7                                      # a task word (ids 0-4 are the specials)
     torch.testing.assert_close(model.embed.features.token.weight[word], E[word])
+
+
+def test_pointer_chase_images_go_through_the_siglip_tower_on_janus(tmp_path):
+    import numpy as np
+
+    from unildr_lab import runs
+    from unildr_lab.backbones.janus_images import SiglipImageEncoder
+    from unildr_lab.tasks import get_task
+    from unildr_lab.tasks.pointer_chase import render
+    task = get_task("pointer-chase")
+    model = runs.train("pointer-chase", "unildr", seed=0, out=tmp_path / "run", steps=2,
+                       backbone="janus-tiny", progress=False, batch_size=2, task=task,
+                       model_overrides=dict(hidden_size=32, num_layers=1, num_heads=4))
+    assert isinstance(task.encoder, SiglipImageEncoder)
+    assert task.feature_dims == {"image": 32} and model.cfg.feature_dims["image"] == 32
+    ex = task.sample(1, seed=0)[0]
+    grid = render(task.cfg, ex.meta["puzzle"])
+    with torch.no_grad():
+        direct = model.backbone.image_features(task.encoder.preprocess(grid))[0].float()
+    torch.testing.assert_close(ex.inputs[0].data, direct)                   # x: SigLIP tokens (N, D)
+    assert ex.inputs[0].data.shape == (4, 32)
+    image_steps = [s for s in ex.steps if s.modality == "image"]
+    assert all(s.features.shape == (1, 32) for s in image_steps)            # steps: one pooled token
+    loaded, task2, _ = runs.load_run(tmp_path / "run")
+    assert isinstance(task2.encoder, SiglipImageEncoder)
+    torch.testing.assert_close(task2.sample(1, seed=0)[0].inputs[0].data, ex.inputs[0].data)
+    with pytest.raises(ValueError, match="uint8"):
+        task.encoder(grid.astype(np.float32))

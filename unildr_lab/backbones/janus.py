@@ -16,8 +16,9 @@
 How the kit uses the last two: ``runs.train`` on a Janus backbone initialises the kit's
 word-level token embedding and LM head from ``embed_tokens`` / ``lm_head`` (each word's row is
 the mean of the rows of its Janus tokens; :mod:`.janus_text`), so layouts and checkpoints stay
-the kit's. ``image_encoder`` gives SigLIP tokens already in width D for images a task or a
-Zebra-CoT chain brings as pixels; the toy tasks keep their own frozen encoders.
+the kit's. ``image_encoder`` gives SigLIP tokens already in width D: ``runs.train`` / ``load_run``
+hand it to a task that takes an image encoder (pointer-chase: its grid and image steps;
+:mod:`.janus_images`); tabletop keeps its own frozen encoders.
 
 Traps of transformers 5.27 this file guards against (tests: tests/backbones/test_janus.py):
 

@@ -191,6 +191,11 @@ class FrozenPatchEncoder:
         self._memo: dict[tuple[str, bytes], Tensor] = {}   # image bytes -> tokens (a pure function)
 
     @property
+    def width(self) -> int:
+        """F, the width of a token."""
+        return self.cfg.feature_dim
+
+    @property
     def _code_width(self) -> int:
         return 2 * self.cfg.grid
 
@@ -273,7 +278,17 @@ class PointerChase:
 
     @property
     def feature_dims(self) -> dict[str, int]:
-        return {"image": self.cfg.feature_dim}
+        return {"image": self.encoder.width}
+
+    def use_image_encoder(self, encoder) -> None:
+        """Encode every image (x and image steps) with ``encoder`` instead of the task's own
+        :class:`FrozenPatchEncoder`: ``encoder(image) -> (N, F)``, ``encoder.pooled(image) ->
+        (1, F)``, ``encoder.width = F`` (on a Janus backbone: its SigLIP tower, see
+        :mod:`unildr_lab.backbones.janus_images`)."""
+        for name in ("pooled", "width"):
+            if not hasattr(encoder, name):
+                raise TypeError(f"use_image_encoder: the encoder has no {name!r}")
+        self.encoder = encoder
 
     def example(self, puzzle: Puzzle) -> Example:
         cfg, v = self.cfg, self.vocab
