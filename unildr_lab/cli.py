@@ -12,12 +12,16 @@ from . import __version__
 
 def _cmd_train(args) -> int:
     from .runs import train
+    from .tasks import get_task
 
     out = Path(args.out)
     extra = {"batch_size": args.batch_size} if args.batch_size else {}
+    if (args.task == "zebra-cot") != bool(args.data):
+        raise SystemExit("--data PATH (a local Zebra-CoT Parquet file or folder) goes with --task zebra-cot")
+    task = get_task(args.task, path=args.data) if args.data else None
     train(args.task, args.variant, args.seed, out, steps=args.steps, backbone=args.backbone,
           resume=args.resume, progress=not args.quiet, eval_n=args.eval_n, janus_path=args.janus_path,
-          **extra)
+          task=task, **extra)
     metrics = json.loads((out / "metrics.json").read_text())
     last = metrics["history"][-1] if metrics["history"] else {}
     print(f"trained {args.task}/{args.variant} seed {args.seed}: {metrics['steps']} steps in "
@@ -111,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     t = sub.add_parser("train", help="train one task x variant x seed")
-    t.add_argument("--task", default="pointer-chase", choices=("pointer-chase", "tabletop"))
+    t.add_argument("--task", default="pointer-chase", choices=("pointer-chase", "tabletop", "zebra-cot"))
+    t.add_argument("--data", default=None,
+                   help="zebra-cot: a local Parquet file or folder in the Zebra-CoT layout")
     t.add_argument("--variant", default="unildr", choices=sorted(VARIANTS))
     t.add_argument("--backbone", default="tiny", choices=("tiny", "janus-tiny", "janus"))
     t.add_argument("--janus-path", default=None,

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 class Variant:
     name: str
     overrides: dict = field(default_factory=dict)
-    tasks: tuple[str, ...] = ("pointer-chase", "tabletop")
+    tasks: tuple[str, ...] = ("pointer-chase", "tabletop", "zebra-cot")
     analysis: str = ""          # which analysis of the paper it belongs to
     summary: str = ""
 

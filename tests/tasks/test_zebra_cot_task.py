@@ -1,0 +1,85 @@
+"""The ``zebra-cot`` task on a synthetic file in the Zebra-CoT layout that the test writes:
+vocabulary, held-out split, chains, training and loading a run, the CLI, and SigLIP images
+on a tiny Janus backbone."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from unildr_lab import runs
+from unildr_lab.cli import main
+from unildr_lab.datasets.zebra_cot import sample_rows, write_zebra_cot_sample
+from unildr_lab.tasks import get_task
+from unildr_lab.tasks.zebra_cot import words_of
+
+SMALL = dict(hidden_size=32, num_layers=1, num_heads=4)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("zebra") / "sample.parquet"
+    write_zebra_cot_sample(path, sample_rows(30, seed=1))
+    return path
+
+
+def test_words_split_on_punctuation():
+    assert words_of("The red square, 12 px.") == ["the", "red", "square", ",", "12", "px", "."]
+
+
+def test_chains_vocabulary_and_held_out_rows(data):
+    task = get_task("zebra-cot", path=str(data))
+    assert len(task.rows) == 30
+    assert {r.index for r in task.held_out_rows} == {0, 5, 10, 15, 20, 25}
+    assert not {r.index for r in task.train_rows} & {r.index for r in task.held_out_rows}
+    for w in ("largest", "square", "outline"):
+        assert w in task.vocab.stoi
+    batch = task.batch(3, 8, seed=0)
+    assert [ex.meta["answer"] for ex in batch] == [ex.meta["answer"] for ex in task.batch(3, 8, seed=0)]
+    held = {(r.question, r.answer) for r in task.held_out_rows}
+    assert all(task.rows[ex.meta["index"]].index % 5 for ex in batch)               # never held out
+    assert all((task.rows[ex.meta["index"]].question, ex.meta["answer"]) in held
+               for ex in task.sample(6, seed=0))
+    ex = next(e for e in (task.example(r) for r in task.rows) if any(s.modality == "image" for s in e.steps))
+    assert ex.inputs[0].modality == "image" and ex.inputs[0].data.shape == (4, 48)    # 16 px / 8 px patches
+    assert all(s.features.shape == (1, 48) for s in ex.steps if s.modality == "image")  # one pooled token
+    assert ex.meta["hops"] == ex.n_steps
+    assert task.vocab.decode(ex.output.data) == ex.meta["answer"]
+
+
+def test_train_and_load_a_run(data, tmp_path):
+    task = get_task("zebra-cot", path=str(data))
+    runs.train("zebra-cot", "unildr", seed=0, out=tmp_path / "run", steps=3, progress=False,
+               batch_size=4, task=task, model_overrides=SMALL)
+    model, task2, cfg = runs.load_run(tmp_path / "run")
+    assert cfg["task"] == "zebra-cot" and cfg["task_config"]["path"] == str(data)
+    a, b = task.sample(4, seed=1), task2.sample(4, seed=1)
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(x.inputs[0].data, y.inputs[0].data)
+    res = task2.evaluate(model, n=8, data_seed=10_000)
+    assert res["n"] == 8 and 0.0 <= res["accuracy"] <= 1.0
+
+
+def test_cli_needs_data_with_zebra_cot(data, tmp_path):
+    with pytest.raises(SystemExit, match="--data PATH"):
+        main(["train", "--task", "zebra-cot", "--out", str(tmp_path / "x"), "--steps", "1"])
+    with pytest.raises(SystemExit, match="--data PATH"):
+        main(["train", "--task", "pointer-chase", "--data", str(data), "--out", str(tmp_path / "x")])
+
+
+def test_missing_file_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nowhere.parquet"):
+        get_task("zebra-cot", path=str(tmp_path / "nowhere.parquet"))
+    with pytest.raises(ValueError, match="needs path"):
+        get_task("zebra-cot")
+
+
+def test_janus_images_are_siglip_tokens(data):
+    pytest.importorskip("transformers")
+    from unildr_lab.backbones.janus_images import SiglipImageEncoder
+    task = get_task("zebra-cot", path=str(data))
+    runs.train("zebra-cot", "direct", seed=0, out=None, steps=1, progress=False, batch_size=2,
+               task=task, backbone="janus-tiny", model_overrides=SMALL)
+    assert isinstance(task.encoder, SiglipImageEncoder) and task.feature_dims == {"image": 32}
+    ex = task.sample(1, seed=0)[0]
+    assert ex.inputs[0].data.shape == (4, 32)                   # the tiny tower: 16 px / 8 px patches
