@@ -521,3 +521,39 @@ def test_pointer_chase_images_go_through_the_siglip_tower_on_janus(tmp_path):
     torch.testing.assert_close(task2.sample(1, seed=0)[0].inputs[0].data, ex.inputs[0].data)
     with pytest.raises(ValueError, match="uint8"):
         task.encoder(grid.astype(np.float32))
+
+
+def test_runs_train_from_a_local_janus_folder_with_its_tokenizer(tmp_path):
+    """The real-weights path end to end, offline: a saved tiny Janus plus a word-level tokenizer
+    in the same folder; the kit's words take the rows of their tokenizer ids, the images go
+    through the folder's SigLIP tower."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import JanusForConditionalGeneration, PreTrainedTokenizerFast
+
+    from unildr_lab import runs
+    from unildr_lab.backbones.janus_images import SiglipImageEncoder
+    from unildr_lab.tasks import get_task
+
+    task = get_task("pointer-chase")
+    words = [w for w in task.vocab.itos if not w.startswith("<")]
+    vocab = {"<unk>": 0, **{w: 3 + i for i, w in enumerate(reversed(words))}}   # not the kit's ids
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.Whitespace()
+    folder = tmp_path / "janus"
+    torch.manual_seed(0)
+    jcfg = tiny_janus_config(32, num_layers=1, num_heads=4, max_positions=256, vocab_size=64)
+    JanusForConditionalGeneration._from_config(jcfg, attn_implementation="sdpa").save_pretrained(folder)
+    PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<unk>").save_pretrained(folder)
+    model = runs.train("pointer-chase", "unildr", seed=0, out=None, steps=1, backbone="janus",
+                       janus_path=str(folder), progress=False, batch_size=2, lr=0.0, task=task,
+                       model_overrides=dict(max_positions=256))
+    red = task.vocab.stoi["red"]
+    torch.testing.assert_close(model.embed.features.token.weight[red],
+                               model.backbone.embed_tokens.weight[vocab["red"]].float())
+    assert isinstance(task.encoder, SiglipImageEncoder)
+    bare = JanusForConditionalGeneration._from_config(jcfg, attn_implementation="sdpa")
+    bare.save_pretrained(tmp_path / "bare")
+    with pytest.raises(BackboneError, match="no usable tokenizer"):
+        runs.train("pointer-chase", "unildr", seed=0, out=None, steps=1, backbone="janus",
+                   janus_path=str(tmp_path / "bare"), progress=False, batch_size=2,
+                   model_overrides=dict(max_positions=256))
