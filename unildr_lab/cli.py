@@ -69,8 +69,9 @@ def _cmd_diagnose(args) -> int:
 def _cmd_variants(args) -> int:
     from .variants import VARIANTS
 
+    width = max(len(",".join(v.tasks)) for v in VARIANTS.values())
     for v in VARIANTS.values():
-        print(f"{v.name:24s} {v.analysis:10s} {','.join(v.tasks):24s} {v.summary}")
+        print(f"{v.name:24s} {v.analysis:10s} {','.join(v.tasks):{width}s} {v.summary}")
     return 0
 
 
