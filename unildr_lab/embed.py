@@ -126,8 +126,7 @@ class Embedder(nn.Module):
 
     def text_stream(self, ids: Tensor, kind: str) -> Tensor:
         """Teacher-forced text stream: inputs ``[<sot>, u_1 .. u_{T-1}]`` for labels ``u_1..u_T``. (T, D)"""
-        shifted = torch.cat((ids.new_full((1,), SOT), ids[:-1]))
-        return self.features.embed("text", shifted) + self.features.kind_vec(kind)
+        return self.text_streams([ids], kind)
 
     def actions(self, a_t: Tensor, t: Tensor, time_emb: Tensor | None = None) -> Tensor:
         """Noisy action chunk a_t (N, H, A) at flow time t (N,) -> action-query inputs (N, H, D);

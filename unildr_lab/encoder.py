@@ -59,8 +59,7 @@ class EncoderPath(nn.Module):
         canvas.put_spans(query_at, q.expand(len(query_at), Q, D).reshape(-1, D))
         p = canvas.build()
         h = backbone(p.embeds, p.mask, p.positions)                                  # (B, L, D)
-        rows = [r for b, start, n in query_at for r in canvas.flat(b, start, n)]
-        hq = h.reshape(-1, D)[torch.tensor(rows, device=h.device).view(-1, Q)]        # (N, Q, D)
+        hq = h.reshape(-1, D)[canvas.rows(query_at, h.device).view(-1, Q)]             # (N, Q, D)
         z = self.project(hq)                                                          # (N, Q, d)
         where = [(b, i) for b, idx, _ in jobs for i in idx]
         return where, z

@@ -291,8 +291,7 @@ class UniLaDiR(nn.Module):
         for kind, blocks in (("noisy", noisy), ("clean", clean)):
             canvas.put_spans(spans[kind], blocks[torch.tensor(src[kind])].reshape(-1, cfg.hidden_size))
         h = self._run(canvas.build())
-        rows = [r for b, start, n in spans["noisy"] for r in canvas.flat(b, start, n)]
-        pred = self.heads.velocity(h[torch.tensor(rows, device=h.device).view(-1, cfg.n_query)])
+        pred = self.heads.velocity(h[canvas.rows(spans["noisy"], h.device).view(-1, cfg.n_query)])
         return self.generator.loss(pred, nb.target)
 
     # --- the joint objective -------------------------------------------------------------

@@ -50,6 +50,11 @@ class Canvas:
         """Flat row indices ``b * L + start + arange(n)`` into a ``(B * L, ...)`` view."""
         return range(b * self.L + start, b * self.L + start + n)
 
+    def rows(self, spans: list[tuple[int, int, int]], device=None) -> Tensor:
+        """Flat row indices of ``spans = [(b, start, n)]``, back to back: (sum n,) int64."""
+        return torch.tensor([r for b, start, n in spans for r in self.flat(b, start, n)],
+                            dtype=torch.long, device=device)
+
     def put(self, b: int, seg: Segment, emb: Tensor, expert: int = 0) -> None:
         """Place ``emb`` (seg.length, D) on segment ``seg`` of example ``b``."""
         if emb.shape != (seg.length, self.D):

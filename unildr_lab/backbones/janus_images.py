@@ -18,6 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..memo import PixelMemo
+
 MEMO_LIMIT = 50_000            # memoised outputs kept at most (a pure function of the pixels)
 
 
@@ -32,7 +34,7 @@ class SiglipImageEncoder:
         self.tower = image_encoder                      # JanusImageEncoder (frozen, eval mode)
         self.size = int(image_encoder.vision_model.config.image_size)
         self.width = int(width)
-        self._memo: dict[tuple[str, bytes], Tensor] = {}
+        self._memo = PixelMemo(MEMO_LIMIT)
 
     def preprocess(self, image: np.ndarray) -> Tensor:
         """(H, W, 3) uint8 -> pixel_values (1, 3, S, S) in [-1, 1]."""
@@ -44,16 +46,6 @@ class SiglipImageEncoder:
         x = F.interpolate(x, size=(self.size, self.size), mode="nearest")
         return x / 127.5 - 1.0
 
-    def _memoised(self, kind: str, image: np.ndarray, fn) -> Tensor:
-        key = (kind, np.ascontiguousarray(image).tobytes())
-        out = self._memo.get(key)
-        if out is None:
-            out = fn(image)
-            if len(self._memo) >= MEMO_LIMIT:
-                self._memo.clear()
-            self._memo[key] = out
-        return out.clone()
-
     def _encode(self, image: np.ndarray) -> Tensor:
         feats = self.tower(self.preprocess(image))[0].float()                    # (N_img, D)
         if feats.shape[-1] != self.width:
@@ -61,10 +53,10 @@ class SiglipImageEncoder:
         return feats
 
     def __call__(self, image: np.ndarray) -> Tensor:
-        return self._memoised("tokens", image, self._encode)
+        return self._memo("tokens", image, self._encode)
 
     def pooled(self, image: np.ndarray) -> Tensor:
-        return self._memoised("pooled", image, lambda im: self(im).mean(0, keepdim=True))
+        return self._memo("pooled", image, lambda im: self(im).mean(0, keepdim=True))
 
 
 def attach_janus_images(task, model) -> bool:

@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 
 from ..chain import Example, Piece, Step
+from ..memo import PixelMemo
 from ..vocab import Vocab
 
 TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
@@ -188,7 +189,7 @@ class FrozenPatchEncoder:
         q, _ = torch.linalg.qr(torch.randn(F, F, generator=g))
         self.rotation = q[:raw] * math.sqrt(F / raw)                              # (raw, F)
         self.palette = torch.tensor([PALETTE[c] for c in cfg.colours], dtype=torch.float32)
-        self._memo: dict[tuple[str, bytes], Tensor] = {}   # image bytes -> tokens (a pure function)
+        self._memo = PixelMemo(MEMO_LIMIT)                  # image bytes -> tokens (a pure function)
 
     @property
     def width(self) -> int:
@@ -215,16 +216,7 @@ class FrozenPatchEncoder:
         G, P = self.cfg.grid, self.cfg.cell_px
         if image.shape != (G * P, G * P, 3):
             raise ValueError(f"image must be ({G * P}, {G * P}, 3), got {image.shape}")
-        if image.dtype != np.uint8:          # the memo key is the raw bytes: one pixel format only
-            raise ValueError(f"image must be uint8 RGB, got dtype {image.dtype}")
-        key = (kind, np.ascontiguousarray(image).tobytes())
-        out = self._memo.get(key)
-        if out is None:
-            out = fn(image)
-            if len(self._memo) >= MEMO_LIMIT:
-                self._memo.clear()
-            self._memo[key] = out
-        return out.clone()
+        return self._memo(kind, image, fn)
 
     def _cells(self, image: np.ndarray) -> Tensor:
         """The image cut into its cells, (G*G, P, P, 3) float, row-major."""
