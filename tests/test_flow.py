@@ -169,3 +169,50 @@ def test_against_torchdiffeq(method):
     ref = torchdiffeq.odeint(lambda t, z: grow(z, t.expand(z.shape[0])), eps, grid, method=method)
     ours = flow.integrate(grow, eps, 8, method, return_trajectory=True)
     torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-10)
+
+
+# --- the flow generator's two parameterisations (generators.FlowGenerator) ---------------
+
+@pytest.mark.parametrize("prediction", ["velocity", "clean"])
+def test_exact_prediction_has_zero_loss(prediction):
+    """The head output that is exactly right (v* or z*) scores zero under the velocity loss."""
+    from unildr_lab.generators import FlowGenerator, NoisyBlocks
+
+    gen = FlowGenerator(prediction)
+    g = torch.Generator().manual_seed(0)
+    z, eps = torch.randn(64, 4, 8, generator=g), torch.randn(64, 4, 8, generator=g)
+    t = torch.rand(64, generator=g) * (1 - gen.T_MIN)      # beyond 1 - T_MIN the clean velocity is clamped
+    nb = NoisyBlocks(flow.interpolate(eps, z, t), t, flow.velocity_target(eps, z))
+    out = nb.target if prediction == "velocity" else z
+    assert float(gen.loss(out, nb)) < 1e-10
+    assert float(gen.loss(out + 0.1, nb)) > 1e-3
+
+
+def test_clean_prediction_velocity_and_sampling():
+    """v_hat = (z_hat - z_t) / (1 - t); a head that always outputs the same clean block sends
+    every Euler path exactly there (the last step lands on it)."""
+    from unildr_lab.generators import FlowGenerator
+
+    gen = FlowGenerator("clean")
+    z_t, out = torch.randn(3, 2, 5), torch.randn(3, 2, 5)
+    t = torch.tensor([0.0, 0.5, 0.99])
+    v = gen.velocity(out, z_t, t)
+    torch.testing.assert_close(v[0], out[0] - z_t[0])
+    torch.testing.assert_close(v[1], (out[1] - z_t[1]) / 0.5)
+    torch.testing.assert_close(v[2], (out[2] - z_t[2]) / gen.T_MIN)        # clamped near t = 1
+    target = torch.randn(2, 5)
+    for steps in (1, 3, 10):
+        end = gen.sample(lambda z, t: target.expand_as(z), torch.randn(4, 2, 5), steps, "euler")
+        torch.testing.assert_close(end, target.expand(4, 2, 5))
+    # the velocity head is the identity on the network output
+    assert FlowGenerator("velocity").velocity(out, z_t, t) is out
+
+
+def test_bad_flow_prediction():
+    from unildr_lab.config import UniLaDiRConfig
+    from unildr_lab.generators import FlowGenerator
+
+    with pytest.raises(ValueError, match="flow prediction"):
+        FlowGenerator("noise")
+    with pytest.raises(ValueError, match="flow_prediction"):
+        UniLaDiRConfig(flow_prediction="noise")

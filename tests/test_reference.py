@@ -50,6 +50,8 @@ def both(model, examples, seed=7):
 @pytest.mark.parametrize("kw,output", [
     ({}, "text"),                                          # mixed text / image / state steps
     (dict(output="action", mot=True, action_horizon=3), "action"),
+    (dict(output="action", mot=True, action_horizon=3, flow_prediction="clean",
+          action_prediction="clean"), "action"),
     (dict(encoding="separate"), "text"),
     (dict(reasoning=False), "text"),                       # direct: x and y only
 ])
@@ -83,3 +85,25 @@ def test_loop_encoding_equals_packed():
 def test_other_latent_targets_are_refused():
     with pytest.raises(ValueError, match="latent_target='cont'"):
         reference_loss(model_for(latent_target="recon"), batch())
+
+
+@pytest.mark.parametrize("prediction", ["velocity", "clean"])
+def test_clean_prediction_samples_what_the_heads_say(prediction):
+    """With ``flow_prediction="clean"`` a head that always outputs the same clean block / chunk
+    makes the sampler return exactly it (the velocity is derived from it); with the velocity
+    head the same constant is integrated as a velocity instead."""
+    from unildr_lab.sampler import generate
+
+    model = model_for(output="action", mot=True, action_horizon=3, flow_prediction=prediction,
+                      action_prediction=prediction,
+                      ode_steps=3, action_steps=4).eval()
+    chunk, block = torch.randn(3, 7), torch.randn(model.cfg.n_query, model.cfg.d_latent)
+    model.heads.action.forward = lambda h: chunk.expand(*h.shape[:-1], 7)
+    model.heads.velocity.forward = lambda h: block.expand(*h.shape[:-1], block.shape[-1])
+    gen = generate(model, batch((0, 0), "action"), force_blocks=[2, 1],
+                   generator=torch.Generator().manual_seed(0))
+    if prediction == "clean":
+        torch.testing.assert_close(gen.actions, chunk.expand(2, 3, 7))
+        torch.testing.assert_close(gen.latents[0], block.expand(2, *block.shape))
+    else:   # noise + 1 * v: the noise survives
+        assert not torch.allclose(gen.actions, chunk.expand(2, 3, 7), atol=1e-3)

@@ -16,6 +16,7 @@ BACKBONES = ("tiny", "janus-tiny", "janus")
 ENCODINGS = ("unified", "separate")
 LATENT_TARGETS = ("cont", "recon", "frozen")
 GENERATORS = ("flow", "l2", "cosine")
+FLOW_PREDICTIONS = ("velocity", "clean")
 SCHEDULES = ("joint", "separate-stage")
 OUTPUTS = ("text", "action")
 ODE_METHODS = ("euler", "midpoint", "heun")
@@ -50,6 +51,8 @@ class UniLaDiRConfig:
     unified_modalities: tuple[str, ...] | None = None   # None = every modality (with "unified")
     latent_target: str = "cont"
     generator: str = "flow"
+    flow_prediction: str = "velocity"   # thought-block flow head: the velocity or the clean block
+    action_prediction: str = "velocity"  # action flow head: the velocity or the clean chunk (generators.py)
     schedule: str = "joint"
     mot: bool = False                 # mixture of transformers: reasoning + action expert
     # losses (paper: lambda_y = 2, lambda = 5)
@@ -71,6 +74,8 @@ class UniLaDiRConfig:
         one_of("encoding", ENCODINGS)
         one_of("latent_target", LATENT_TARGETS)
         one_of("generator", GENERATORS)
+        one_of("flow_prediction", FLOW_PREDICTIONS)
+        one_of("action_prediction", FLOW_PREDICTIONS)
         one_of("schedule", SCHEDULES)
         one_of("output", OUTPUTS)
         one_of("ode_method", ODE_METHODS)

@@ -26,6 +26,8 @@ from torch import Tensor
 
 from . import flow
 
+from .config import FLOW_PREDICTIONS
+
 
 @dataclass
 class NoisyBlocks:
@@ -40,7 +42,33 @@ Predict = Callable[[Tensor, Tensor], Tensor]
 
 
 class FlowGenerator:
+    """Flow matching (paper Eq. 4). ``prediction`` is what the network's head outputs:
+
+    - ``"velocity"``: ``v_hat`` itself;
+    - ``"clean"``: the clean block ``z_hat``, turned into the velocity of the straight path
+      through ``z_t``, ``v_hat = (z_hat - z_t) / max(1 - t, T_MIN)`` (x-prediction, as in
+      Li & He 2025, "Back to Basics: Let Denoising Generative Models Denoise"). The loss is
+      the same velocity loss and sampling the same ODE; only what the network has to output
+      differs. At ``t = 0`` the velocity head must output ``E[z*|x] - eps``, i.e. copy the
+      noise through while it learns the conditional mean; the clean head outputs
+      ``E[z*|x]`` and never sees the noise in its target, which the toys learn far faster
+      (see the tabletop task's design notes).
+    """
+
     name = "flow"
+    T_MIN = 0.05          # 1 - t is clamped here: the velocity of a clean prediction stays finite
+
+    def __init__(self, prediction: str = "velocity"):
+        if prediction not in FLOW_PREDICTIONS:
+            raise ValueError(f"flow prediction must be one of {FLOW_PREDICTIONS}, got {prediction!r}")
+        self.prediction = prediction
+
+    def velocity(self, out: Tensor, z_t: Tensor, t: Tensor) -> Tensor:
+        """The network's output (N, Q, d) at ``z_t`` (N, Q, d), time ``t`` (N,) -> velocity."""
+        if self.prediction == "velocity":
+            return out
+        left = (1 - t).clamp(min=self.T_MIN).reshape(-1, *([1] * (out.dim() - 1)))
+        return (out - z_t) / left
 
     def trajectory_length(self, steps: int) -> int:
         return steps + 1
@@ -51,12 +79,20 @@ class FlowGenerator:
         t = torch.rand(z_star.shape[0], device=z_star.device, dtype=z_star.dtype)  # t_i ~ U[0,1]
         return NoisyBlocks(flow.interpolate(eps, z_star, t), t, flow.velocity_target(eps, z_star))
 
-    def loss(self, pred: Tensor, target: Tensor) -> Tensor:
-        return F.mse_loss(pred.float(), target.float())
+    def loss(self, pred: Tensor, nb: NoisyBlocks) -> Tensor:
+        if self.prediction == "velocity":
+            return F.mse_loss(pred.float(), nb.target.float())
+        # clean: ||z_hat - z*||^2 = (1 - t)^2 ||v_hat - v*||^2, the velocity loss without the
+        # 1 / (1 - t)^2 weight that would drown the t ~ 0 blocks (the ones that read x)
+        left = (1 - nb.t.float()).reshape(-1, *([1] * (pred.dim() - 1)))
+        z_star = nb.z_in.float() + left * nb.target.float()
+        return F.mse_loss(pred.float(), z_star)
 
     def sample(self, predict: Predict, noise: Tensor, steps: int, method: str,
                return_trajectory: bool = False) -> Tensor:
-        return flow.integrate(predict, noise, steps, method, return_trajectory)
+        def velocity(z: Tensor, t: Tensor) -> Tensor:
+            return self.velocity(predict(z, t), z, t)
+        return flow.integrate(velocity, noise, steps, method, return_trajectory)
 
 
 class RegressionGenerator:
@@ -73,10 +109,11 @@ class RegressionGenerator:
         N = z_star.shape[0]
         return NoisyBlocks(torch.zeros_like(z_star), z_star.new_zeros(N), z_star)
 
-    def loss(self, pred: Tensor, target: Tensor) -> Tensor:
+    def loss(self, pred: Tensor, nb: NoisyBlocks) -> Tensor:
+        target = nb.target.float()
         if self.name == "l2":
-            return F.mse_loss(pred.float(), target.float())
-        return (1 - F.cosine_similarity(pred.float(), target.float(), dim=-1)).mean()
+            return F.mse_loss(pred.float(), target)
+        return (1 - F.cosine_similarity(pred.float(), target, dim=-1)).mean()
 
     def sample(self, predict: Predict, noise: Tensor, steps: int, method: str,
                return_trajectory: bool = False) -> Tensor:
@@ -87,5 +124,6 @@ class RegressionGenerator:
         return torch.stack((z0, z)) if return_trajectory else z
 
 
-def make_generator(name: str):
-    return FlowGenerator() if name == "flow" else RegressionGenerator(name)
+def make_generator(name: str, prediction: str = "velocity"):
+    """The generator ``name`` (``flow_prediction`` only applies to flow)."""
+    return FlowGenerator(prediction) if name == "flow" else RegressionGenerator(name)

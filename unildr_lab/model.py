@@ -67,7 +67,7 @@ class UniLaDiR(nn.Module):
                              f"cfg.hidden_size {cfg.hidden_size}")
         self.embed = Embedder(cfg)
         self.heads = Heads(cfg)
-        self.generator = make_generator(cfg.generator)
+        self.generator = make_generator(cfg.generator, cfg.flow_prediction)
         self.encoder = (LatentEncoder(cfg, self.backbone, self.embed.features)
                         if cfg.reasoning else None)
         if cfg.reasoning and cfg.schedule == "separate-stage":
@@ -176,7 +176,8 @@ class UniLaDiR(nn.Module):
             a = torch.stack([ex.output.data for ex in examples]).to(canvas.like)   # (B, H, A)
             eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
             act_in = self.embed.actions(flow.interpolate(eps, a, t), t)           # (B, H, D)
-            act_v = flow.velocity_target(eps, a)                                  # (B, H, A)
+            act_v = (flow.velocity_target(eps, a) if cfg.action_prediction == "velocity"
+                     else a)                    # the head's target: v* or the clean chunk (B, H, A)
         # Walk the layouts once, collecting where each source goes; then embed each source in
         # one call and place it in one piece (per-segment slices would cost a node each).
         x_at, clean_at, clean_src, text_at, text_ids, out_at, out_ids = [], [], [], [], [], [], []
@@ -292,7 +293,7 @@ class UniLaDiR(nn.Module):
             canvas.put_spans(spans[kind], blocks[torch.tensor(src[kind])].reshape(-1, cfg.hidden_size))
         h = self._run(canvas.build())
         pred = self.heads.velocity(h[canvas.rows(spans["noisy"], h.device).view(-1, cfg.n_query)])
-        return self.generator.loss(pred, nb.target)
+        return self.generator.loss(pred, nb)
 
     # --- the joint objective -------------------------------------------------------------
     def loss(self, examples: list[Example], diffusion: bool = True,

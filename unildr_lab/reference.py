@@ -107,7 +107,7 @@ def _continuation(model: UniLaDiR, examples, z_star, xs) -> tuple[Tensor, Tensor
         a = torch.stack([ex.output.data for ex in examples]).to(emb.latent_in.weight)  # (B, H, A)
         eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
         act_in = emb.actions(flow.interpolate(eps, a, t), t)                   # (B, H, D)
-        act_v = flow.velocity_target(eps, a)                                   # (B, H, A)
+        act_v = flow.velocity_target(eps, a) if cfg.action_prediction == "velocity" else a
     h0 = xs[0]
     text_sum, cont_sum, count = h0.new_zeros(()), h0.new_zeros(()), 0
     # target stream of step i (2..K) reads x and the clean blocks < i
@@ -186,7 +186,7 @@ def _diffusion(model: UniLaDiR, z_star, xs) -> Tensor:
         for b, h in zip(members, _run(model, seqs, masks, _zeros(seqs)), strict=True):
             pred[first[b] + i - 1] = h[-Q:]                                       # (Q, D)
     v_hat = model.heads.velocity(torch.stack(pred))                             # (N, Q, d)
-    return model.generator.loss(v_hat, nb.target)
+    return model.generator.loss(v_hat, nb)
 
 
 def _zeros(seqs: list[Tensor]) -> list[Tensor]:

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .chain import Example
+from .generators import FlowGenerator
 from .vocab import EOT, SOT
 
 
@@ -231,13 +232,12 @@ def decode_output(model, prefix: Prefix, examples: list[Example],
     noise = torch.randn(B, H, A, generator=generator, dtype=like.dtype).to(dev)
     step = prefix.prepare(C + H, torch.ones(C + H, C + H, dtype=torch.bool), expert=1)
 
-    def velocity(a: Tensor, t: Tensor) -> Tensor:
+    def predict(a: Tensor, t: Tensor) -> Tensor:
         emb = torch.cat((ctx, model.embed.actions(a, t, time_emb=prefix.times(t))), dim=1)  # (B, C+H, D)
         h = prefix.read(emb, step)
         return model.heads.action(h[:, C:])
 
-    from .flow import integrate
-    return None, integrate(velocity, noise, cfg.action_steps, "euler")
+    return None, FlowGenerator(cfg.action_prediction).sample(predict, noise, cfg.action_steps, "euler")
 
 
 def _stop_prob(model, h: Tensor) -> Tensor:

@@ -21,6 +21,7 @@ from unildr_lab.tasks.tabletop import (
     robot_state,
     success,
 )
+from unildr_lab.tasks.tabletop.expert import plan_keyframes
 from unildr_lab.tasks.tabletop.scene import HALF
 
 HOLD, OPEN = 0.0, 1.0
@@ -304,3 +305,28 @@ def test_bad_inputs_raise_clear_errors():
         robot_state("not a scene")
     with pytest.raises(ValueError, match="family"):
         make_demos("juggle", 1)
+
+
+def test_perturbed_demos_label_the_expert_from_where_the_gripper_is():
+    """DART demos: executed actions replay the scenes, each label is the expert's next action
+    from the scene it is taken in, keyframes are still reached exactly, noise 0 is the plain demo."""
+    from unildr_lab.tasks.tabletop.expert import segment_actions
+
+    clean = make_demos("pick_place", 2, seed=8)
+    assert all(np.array_equal(d.actions, d.executed) for d in clean)
+    for d in make_demos("pick_place", 2, seed=8, noise=0.3) + make_demos("push", 2, seed=8, noise=0.3):
+        assert not np.array_equal(d.actions, d.executed) and d.success
+        env = TabletopEnv()
+        env.reset(d.seed, d.family)
+        for t, a in enumerate(d.executed):
+            scene = env.step(a)
+            assert np.array_equal(scene.block_pos, d.scenes[t + 1].block_pos)
+            assert np.array_equal(scene.gripper_pos, d.scenes[t + 1].gripper_pos)
+        frames = plan_keyframes(d.scenes[0])
+        starts = [0, *d.keyframes[:-1].tolist()]
+        for frame, t0, k in zip(frames, starts, d.keyframes.tolist(), strict=True):
+            assert np.allclose(d.scenes[k].gripper_pos, frame.pos, atol=1e-6)
+            for t in range(t0, k):
+                np.testing.assert_allclose(d.actions[t], segment_actions(d.scenes[t], frame, env.config)[0])
+    with pytest.raises(ValueError, match="noise"):
+        make_demos("push", 1, noise=1.5)

@@ -59,7 +59,7 @@ def test_frozen_encoders_are_deterministic_and_shaped(task):
     scene = TabletopEnv().reset(1, "sort")
     img, cloud = render(scene, 32), point_cloud(scene, 256, seed=2)
     enc = task.encode(task.observe(scene, 1))
-    assert enc.image.shape == (16, task.cfg.image_width)
+    assert enc.image.shape == ((32 // task.cfg.patch) ** 2, task.cfg.image_width)
     assert enc.cloud.shape == (16, task.feature_dims["pointcloud"]) and enc.state.shape == (1, 8)
     assert torch.equal(FrozenImageEncoder(seed=5)(img), FrozenImageEncoder(seed=5)(img))
     assert not torch.equal(FrozenImageEncoder(seed=5)(img), FrozenImageEncoder(seed=6)(img))
@@ -85,7 +85,7 @@ def test_standardised_features_have_unit_variance_and_stay_fixed(task):
         other = again.standardisers[m]
         assert torch.equal(n.mean, other.mean) and torch.equal(n.scale, other.scale)
     batch = task.batch(0, 64, seed=0)
-    for i, lo in ((0, 0.5), (1, 0.3), (2, 0.5)):            # image, cloud (constant codes), state
+    for i, lo in ((0, 0.5), (1, 0.3), (2, 0.5)):            # state, cloud (constant codes), image
         v = torch.stack([ex.steps[i].gt for ex in batch]).var(0).mean()
         assert lo < v < 2.5
     raw = Tabletop(**TINY_TASK, standardise=False)
@@ -131,8 +131,8 @@ def test_examples_are_well_formed(task):
     H = task.cfg.action_horizon
     for ex in task.batch(0, 24, seed=0):
         validate_example(ex, task.feature_dims, len(task.vocab), max_steps=4, action_dim=7)
-        assert [p.modality for p in ex.inputs] == ["image", "pointcloud", "text", "state"]
-        assert [s.modality for s in ex.steps] == ["image", "pointcloud", "state"]
+        assert [p.modality for p in ex.inputs] == ["text", "image", "pointcloud", "state"]
+        assert [s.modality for s in ex.steps] == ["state", "pointcloud", "image"]
         assert ex.output.data.shape == (H, 7) and [p.modality for p in ex.output_context] == ["state"]
         m = ex.meta
         assert m["ratio"] in task.cfg.ratios and 0 <= m["tau"] - m["tau0"] < m["ratio"]
@@ -144,10 +144,10 @@ def test_example_targets_are_the_next_keyframe_and_padding_stands_still(task):
     k0 = int(demo.keyframes[0])
     ex = task.example_from_demo(demo, 0, 4, 3)
     key = task.encode(task.observe(demo.scenes[k0], demo.seed))
-    assert torch.equal(ex.steps[0].features, key.image) and torch.equal(ex.steps[2].features, key.state)
+    assert torch.equal(ex.steps[2].features, key.image) and torch.equal(ex.steps[0].features, key.state)
     now = task.encode(task.observe(demo.scenes[3], demo.seed))
     first = task.encode(task.observe(demo.scenes[0], demo.seed))
-    assert torch.equal(ex.inputs[0].data, first.image)                  # x at tau0
+    assert torch.equal(ex.inputs[1].data, first.image)                  # x at tau0
     assert torch.equal(ex.output_context[0].data, now.state)             # the state at tau
     assert torch.allclose(task.unnormalise(ex.output.data), torch.from_numpy(demo.actions[3:7]))
     last = task.example_from_demo(demo, demo.T - 1, 1, 0)
@@ -155,7 +155,7 @@ def test_example_targets_are_the_next_keyframe_and_padding_stands_still(task):
     assert torch.allclose(tail[1:, :6], torch.zeros(3, 6), atol=1e-6)
     assert torch.all(tail[1:, 6] == float(demo.actions[-1, 6]))
     direct = Tabletop(**TINY_TASK, observation="decision").example_from_demo(demo, 0, 4, 3)
-    assert torch.equal(direct.inputs[0].data, now.image)                # x at tau for `direct`
+    assert torch.equal(direct.inputs[1].data, now.image)                # x at tau for `direct`
 
 
 def test_for_config_picks_the_observation_time_of_the_policy(task):
@@ -167,7 +167,7 @@ def test_for_config_picks_the_observation_time_of_the_policy(task):
 def test_batches_are_pure_functions_of_seed_and_step(task):
     a, b = task.batch(5, 6, seed=1), Tabletop(**TINY_TASK).batch(5, 6, seed=1)
     assert [x.meta for x in a] == [x.meta for x in b]
-    assert all(torch.equal(x.output.data, y.output.data) and torch.equal(x.inputs[1].data, y.inputs[1].data)
+    assert all(torch.equal(x.output.data, y.output.data) and torch.equal(x.inputs[2].data, y.inputs[2].data)
                for x, y in zip(a, b, strict=True))
     assert [x.meta for x in task.batch(6, 6, seed=1)] != [x.meta for x in a]
     assert [x.meta for x in task.batch(5, 6, seed=2)] != [x.meta for x in a]

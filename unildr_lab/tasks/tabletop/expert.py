@@ -15,6 +15,16 @@ fewest steps that keep every axis within ``max_step`` and the yaw within
 ``max_yaw_step``; a pure grip change takes one step. Each segment is planned from the
 gripper's actual pose, so float rounding never accumulates. The demo's keyframe index
 ``k`` is the time step at which the scene ``scenes[k]`` has reached that keyframe.
+
+With ``noise > 0`` the demo is *perturbed* (DART, Laskey et al. 2017): every step but the
+last of a segment executes the expert's action plus Gaussian noise on the translation
+(std ``noise * max_step`` per axis), and the next label is the expert's action from where
+the gripper actually is. The labels (``actions``) are what a policy learns; the executed
+actions (``executed``) are what happened. A policy trained on clean demos only ever saw
+the expert's own path, and drifted off it within a few steps of a rollout; the perturbed
+demos show it how to come back. The push itself (fingers on the block) is never perturbed,
+so the block still travels in a straight line; each segment still ends exactly on its
+keyframe.
 """
 
 from __future__ import annotations
@@ -48,9 +58,12 @@ class Keyframe:
 class Demo:
     """One expert demonstration.
 
-    scenes:          T + 1 scenes; ``scenes[t]`` is the state before ``actions[t]``.
-    actions:         (T, 7) float32 actions (replaying them from ``scenes[0]`` reproduces
-                     ``scenes`` exactly).
+    scenes:          T + 1 scenes; ``scenes[t]`` is the state before ``executed[t]``.
+    actions:         (T, 7) float32 expert actions, the labels: ``actions[t]`` is what the
+                     expert does from ``scenes[t]``.
+    executed:        (T, 7) float32 actions that were executed (replaying them from
+                     ``scenes[0]`` reproduces ``scenes`` exactly); equal to ``actions``
+                     unless the demo is perturbed (``noise > 0``, see the module docstring).
     keyframes:       (K,) int64 strictly increasing time steps in ``1..T``; ``scenes[k]``
                      is the state when keyframe ``keyframe_names[i]`` is reached; the last is T.
     keyframe_names:  K names (see the module docstring).
@@ -65,6 +78,11 @@ class Demo:
     instruction: str
     seed: int
     success: bool
+    executed: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.executed is None:
+            self.executed = self.actions
 
     @property
     def T(self) -> int:
@@ -140,19 +158,41 @@ def segment_actions(scene: Scene, frame: Keyframe, config: TabletopConfig) -> np
     return np.tile(step.astype(np.float32), (n, 1))  # (n, 7)
 
 
-def run_expert(env: TabletopEnv, seed: int, family: str) -> Demo:
-    """Reset ``env`` with ``(seed, family)``, run the expert and record the demo."""
+MAX_SEGMENT = 200  # a perturbed segment gives up after this many steps (never seen)
+
+
+def run_expert(env: TabletopEnv, seed: int, family: str, noise: float = 0.0) -> Demo:
+    """Reset ``env`` with ``(seed, family)``, run the expert and record the demo
+    (``noise``: the perturbation std in units of ``max_step``, see the module docstring)."""
+    if not 0.0 <= noise <= 1.0:
+        raise ValueError(f"noise must be in [0, 1] (a fraction of max_step), got {noise}")
     scene = env.reset(seed, family)
-    scenes, actions, keyframes = [scene], [], []
+    rng = np.random.default_rng([int(seed), 0xDA27])
+    scenes, actions, executed, keyframes = [scene], [], [], []
     frames = plan_keyframes(scene)
     for frame in frames:
-        for a in segment_actions(scenes[-1], frame, env.config):
-            actions.append(a)
-            scenes.append(env.step(a))
+        if noise == 0.0:
+            for a in segment_actions(scenes[-1], frame, env.config):
+                actions.append(a)
+                executed.append(a)
+                scenes.append(env.step(a))
+        else:
+            quiet = family == "push" and frame.name == "push"
+            for _ in range(MAX_SEGMENT):
+                seg = segment_actions(scenes[-1], frame, env.config)
+                a, e = seg[0], seg[0].copy()
+                if len(seg) > 1 and not quiet:
+                    e[:3] += (noise * env.config.max_step * rng.standard_normal(3)).astype(np.float32)
+                actions.append(a)
+                executed.append(e)
+                scenes.append(env.step(e))
+                if len(seg) == 1:
+                    break
         keyframes.append(len(actions))
     return Demo(
         scenes=scenes,
         actions=np.stack(actions).astype(np.float32),  # (T, 7)
+        executed=np.stack(executed).astype(np.float32),  # (T, 7)
         keyframes=np.asarray(keyframes, dtype=np.int64),  # (K,)
         keyframe_names=tuple(f.name for f in frames),
         family=family,
@@ -163,9 +203,11 @@ def run_expert(env: TabletopEnv, seed: int, family: str) -> Demo:
 
 
 def make_demos(
-    family: str, n: int = 100, seed: int = 0, config: TabletopConfig | None = None
+    family: str, n: int = 100, seed: int = 0, config: TabletopConfig | None = None,
+    noise: float = 0.0,
 ) -> list[Demo]:
-    """``n`` expert demos of ``family``; demo ``i`` uses reset seed ``seed * 1_000_003 + i``.
+    """``n`` expert demos of ``family``; demo ``i`` uses reset seed ``seed * 1_000_003 + i``
+    (``noise``: perturbed demos, see :func:`run_expert`).
 
     Deterministic given the arguments; distinct ``seed`` values give disjoint scene seeds
     for ``n <= 1_000_003``. Failed demos are kept, with ``success=False``.
@@ -177,4 +219,4 @@ def make_demos(
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
     env = TabletopEnv(config)
-    return [run_expert(env, seed * 1_000_003 + i, family) for i in range(n)]
+    return [run_expert(env, seed * 1_000_003 + i, family, noise) for i in range(n)]

@@ -41,7 +41,8 @@ WORDS: tuple[str, ...] = tuple(
 )
 
 PLACE_LOW, PLACE_HIGH = 0.12, 0.88  # object centres are sampled inside this square
-PUSH_MARGIN = 0.03  # gap between the fingers and the block before a push starts
+PUSH_MARGIN = 0.06  # gap between the fingers and the block before a push starts (room for a
+# learned policy to lower its fingers without landing on the block: at 0.03 it often did)
 REST_TOL = 1e-3  # a block "rests" at a height when it is within this of it
 
 

@@ -21,7 +21,9 @@ BLOCK_SIZE = 0.08  # side of a cube block
 HALF = BLOCK_SIZE / 2  # half side; a block resting on the table has its centre at z = HALF
 PAD_SIZE = 0.14  # side of a flat target pad (pads have no thickness)
 GRIPPER_RADIUS = 0.02  # horizontal radius of the fingers when they push a block
-GRASP_RADIUS = 0.03  # closing with the grasp point this close (horizontally) to a centre grasps
+GRASP_RADIUS = 0.045  # closing with the grasp point this close (horizontally) to a centre grasps
+# (a little over half a block: the open fingers span the cube with room to spare; at 0.03 the
+# learned policies closed 3-4 cm off centre and missed again and again, see the task notes)
 Z_MIN = 0.03  # lowest grasp point: the fingertips then touch the table
 Z_MAX = 0.5  # highest grasp point
 SETTLE_TOL = 1e-6  # tolerance when comparing resting heights

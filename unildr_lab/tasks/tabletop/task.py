@@ -5,10 +5,10 @@ time* tau0 and a *decision time* tau = tau0 + delta (paper App. B.2: reasoning-t
 ratios 1:1, 1:2, 1:4 are mixed in training, delta in [0, r)); k is the first keyframe after
 tau0::
 
-    x     = [image(tau0) (N_img, F_img); cloud(tau0) (N_pc, F_pc); instruction; state(tau0) (1, 8)]
-    s_1   = Step("image",      image(k))      # the next keyframe, as the frozen encoders see it
+    x     = [instruction; image(tau0) (N_img, F_img); cloud(tau0) (N_pc, F_pc); state(tau0) (1, 8)]
+    s_1   = Step("state",      state(k))      # the next keyframe, as the frozen encoders see it
     s_2   = Step("pointcloud", cloud(k))
-    s_3   = Step("state",      state(k))
+    s_3   = Step("image",      image(k))      # (order: TabletopTaskConfig.step_order)
     y     = Piece("action", a[tau : tau + H])  # (H, 7), normalised; padded after the demo's end
     output_context = [Piece("state", state(tau))]   # what the action stream reads at tau
 
@@ -95,6 +95,9 @@ class TabletopTaskConfig:
     families:          task families used for training and evaluation.
     demos_per_family:  expert demos per family (paper: 100 per RLBench task).
     demo_seed:         ``make_demos`` seed of the training demos (reset seeds < 10^12).
+    demo_noise:        perturbation of the training demos (DART; std as a fraction of the
+                       step limit, :func:`.expert.run_expert`); demos that end unsuccessful are
+                       dropped. Held-out demos (:meth:`Tabletop.sample`) are never perturbed.
     image_size, patch, image_width:   rendered image S x S, patch p, token width F_img.
     cloud_points:      N points of the sensed cloud.
     cloud_encoder:     "palette" (default; :class:`.encoders.PaletteCloudEncoder`, semantic
@@ -102,6 +105,10 @@ class TabletopTaskConfig:
                        (:class:`.encoders.FrozenCloudEncoder`: ``cloud_grid`` x ``cloud_grid``
                        cells, token width ``cloud_width``); see DESIGN NOTES below.
     encoder_seed:      seed of the frozen encoders.
+    step_order:        modalities of the keyframe's teacher steps s_1..s_3, in chain order. The
+                       state comes first: it carries the subgoal pose the action stream needs,
+                       and as z_1 it is generated from x alone, before any generated block
+                       could have drifted (see DESIGN NOTES).
     action_horizon:    H, actions per chunk.
     ratios:            reasoning-to-action ratios r mixed in training (delta in [0, r)).
     reason_every:      one reasoning update per this many decisions at evaluation (paper: 4).
@@ -118,14 +125,16 @@ class TabletopTaskConfig:
     families: tuple[str, ...] = FAMILIES
     demos_per_family: int = 100
     demo_seed: int = 0
+    demo_noise: float = 0.3
     image_size: int = 32
-    patch: int = 8
+    patch: int = 16
     image_width: int = 48
     cloud_points: int = 256
     cloud_grid: int = 4
     cloud_encoder: str = "palette"
     cloud_width: int = 48
     encoder_seed: int = 1234
+    step_order: tuple[str, ...] = ("state", "pointcloud", "image")
     action_horizon: int = 4
     ratios: tuple[int, ...] = (1, 2, 4)
     reason_every: int = 4
@@ -137,6 +146,9 @@ class TabletopTaskConfig:
 
     def __post_init__(self):
         self.families = tuple(self.families)
+        self.step_order = tuple(self.step_order)
+        if sorted(self.step_order) != ["image", "pointcloud", "state"]:
+            raise ValueError(f"step_order must order image, pointcloud and state, got {self.step_order}")
         self.ratios = tuple(int(r) for r in self.ratios)
         self.action_scale = tuple(float(s) for s in self.action_scale)
         self.action_offset = tuple(float(s) for s in self.action_offset)
@@ -156,6 +168,8 @@ class TabletopTaskConfig:
         if not 0 <= self.demo_seed < EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE):
             raise ValueError(f"demo_seed must be in [0, {EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE)}) "
                              f"so training scenes never meet held-out ones, got {self.demo_seed}")
+        if not 0.0 <= self.demo_noise <= 1.0:
+            raise ValueError(f"demo_noise must be in [0, 1], got {self.demo_noise}")
         if not self.ratios or min(self.ratios) < 1:
             raise ValueError(f"ratios must be positive ints, got {self.ratios}")
         if self.cloud_encoder not in CLOUD_ENCODERS:
@@ -307,9 +321,12 @@ class Tabletop:
         return self._instr[text]
 
     def inputs(self, enc: Encoded, instruction: str) -> list[Piece]:
-        """x = [image; point cloud; instruction; state]."""
-        return [Piece("image", enc.image), Piece("pointcloud", enc.cloud),
-                Piece("text", self.instruction_ids(instruction)), Piece("state", enc.state)]
+        """x = [instruction; image; point cloud; state]: x is read causally, so the
+        instruction comes first and every observation token can read it (which block, which
+        pad); behind the observation, the instruction could only be matched to it by the
+        tokens after it."""
+        return [Piece("text", self.instruction_ids(instruction)), Piece("image", enc.image),
+                Piece("pointcloud", enc.cloud), Piece("state", enc.state)]
 
     # --- actions -------------------------------------------------------------------------
     def normalise(self, actions: Tensor) -> Tensor:
@@ -327,7 +344,8 @@ class Tabletop:
         if self._demos is None:
             c = self.cfg
             self._demos = [d for f in c.families
-                           for d in make_demos(f, c.demos_per_family, c.demo_seed, self.sim_config)]
+                           for d in make_demos(f, c.demos_per_family, c.demo_seed, self.sim_config,
+                                               c.demo_noise) if d.success]
             self._pairs = np.array([(i, t) for i, d in enumerate(self._demos) for t in range(d.T)],
                                    dtype=np.int64)
         return self._demos
@@ -361,7 +379,8 @@ class Tabletop:
             pad[:, 6] = demo.actions[-1, 6]
             chunk = np.concatenate([chunk, pad])
         y = self.normalise(torch.from_numpy(np.ascontiguousarray(chunk)))  # (H, 7)
-        steps = [Step("image", e_k.image), Step("pointcloud", e_k.cloud), Step("state", e_k.state)]
+        feats = {"image": e_k.image, "pointcloud": e_k.cloud, "state": e_k.state}
+        steps = [Step(m, feats[m]) for m in self.cfg.step_order]
         meta = {"family": demo.family, "seed": demo.seed, "tau0": tau0, "tau": tau, "ratio": ratio,
                 "keyframe": k, "keyframe_name": demo.keyframe_names[j]}
         return Example(self.inputs(e_x, demo.instruction), steps, Piece("action", y), meta,
@@ -403,12 +422,12 @@ class Tabletop:
                     num_heads=4, d_latent=32, n_query=4, max_blocks=4, max_answer_tokens=1,
                     max_target_tokens=max(16, self.cloud_encoder.n_tokens,
                                           self.image_encoder.n_tokens),
-                    ode_steps=3, action_steps=10)
+                    ode_steps=3, action_steps=10, flow_prediction="clean")
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant (1 CPU thread: about 4 min
         for ``direct``, 14 min for ``unildr``, whose three packed passes cost ~3.4x per step)."""
-        return dict(steps=2000, batch_size=32, lr=2e-3)
+        return dict(steps=4000, batch_size=32, lr=2e-3)
 
     # --- evaluation ----------------------------------------------------------------------
     def eval_episodes(self, n: int, data_seed: int) -> tuple[list[int], list[str]]:
