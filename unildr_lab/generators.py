@@ -25,7 +25,6 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from . import flow
-
 from .config import FLOW_PREDICTIONS
 
 
