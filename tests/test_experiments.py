@@ -38,3 +38,54 @@ def test_curve_fields_are_typed_and_bad_ones_named():
     with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V, got 'x.grid=3'"):
         curve.parse_fields(["x.grid=3"])
 
+
+
+def load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_tabletop_runs(tmp_path_factory):
+    """A tiny latent and a tiny direct tabletop policy (3 steps each), as checkpoint folders."""
+    from unildr_lab.runs import train
+    from unildr_lab.tasks import get_task
+
+    root = tmp_path_factory.mktemp("tabletop")
+    tiny = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8)
+    for variant in ("unildr", "direct"):
+        task = get_task("tabletop", demos_per_family=2, max_steps=(6, 6, 6, 6))
+        train("tabletop", variant, 0, root / variant, steps=3, task=task, progress=False, batch_size=4,
+              model_overrides=tiny)
+    return root
+
+
+def test_tabletop_diagnosis_prints_every_measure(tiny_tabletop_runs, capsys):
+    diagnose = load_script("tabletop_diagnose")
+    diagnose.main([str(tiny_tabletop_runs / "unildr"), "--n", "8"])
+    out = capsys.readouterr().out
+    for key in ("action cosine (generated chain)", "action cosine (teacher chain z*)",
+                "action cosine (zeroed chain)", "block 1 (state)", "by the keyframe ahead"):
+        assert key in out
+    diagnose.main([str(tiny_tabletop_runs / "direct"), "--n", "8"])
+    out = capsys.readouterr().out
+    assert "action cosine (generated chain)" in out and "teacher chain" not in out
+
+
+def test_tabletop_table_measures_every_condition(tiny_tabletop_runs, tmp_path, capsys):
+    import json
+
+    table = load_script("tabletop_table")
+    out_json = tmp_path / "t.json"
+    table.main(["--seeds", "10000", "10001", "--n", "4", "--rate-repeats", "2", "--rate-decisions", "5",
+                "--direct", str(tiny_tabletop_runs / "direct"), "--unildr", str(tiny_tabletop_runs / "unildr"),
+                "--json", str(out_json)])
+    out = capsys.readouterr().out
+    assert "| unildr, cross chain |" in out and "ratio unildr / direct" in out
+    res = json.loads(out_json.read_text())
+    assert len(res["rows"]) == 2 * (1 + 4) and len(res["decisions_per_second"]["unildr"]) == 2
+    assert {(r["model"], r["intervention"]) for r in res["rows"]} == {
+        ("direct", "intact"), *(("unildr", iv) for iv in table.INTERVENTIONS)}
+    assert all(r["n_rollouts"] == 4 and 0 <= r["success"] <= 1 for r in res["rows"])
