@@ -51,7 +51,8 @@ def _rates(folders: dict[str, str], repeats: int, decisions: int) -> dict[str, l
     out: dict[str, list[float]] = {k: [] for k in folders}
     for i in range(repeats):
         for k, (model, task, _) in loaded.items():
-            out[k].append(control_rate(model, task, seed=10_000 + i, decisions=decisions).decisions_per_second)
+            rate = control_rate(model, task, seed=10_000 + i, decisions=decisions)
+            out[k].append(rate.decisions_per_second)
     return out
 
 

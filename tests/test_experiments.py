@@ -80,7 +80,8 @@ def test_tabletop_table_measures_every_condition(tiny_tabletop_runs, tmp_path, c
     table = load_script("tabletop_table")
     out_json = tmp_path / "t.json"
     table.main(["--seeds", "10000", "10001", "--n", "4", "--rate-repeats", "2", "--rate-decisions", "5",
-                "--direct", str(tiny_tabletop_runs / "direct"), "--unildr", str(tiny_tabletop_runs / "unildr"),
+                "--direct", str(tiny_tabletop_runs / "direct"),
+                "--unildr", str(tiny_tabletop_runs / "unildr"),
                 "--json", str(out_json)])
     out = capsys.readouterr().out
     assert "| unildr, cross chain |" in out and "ratio unildr / direct" in out
