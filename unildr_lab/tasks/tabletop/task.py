@@ -22,38 +22,33 @@ step limit, yaw by the yaw limit, the grip {0, 1} to {-1, 1} (:meth:`Tabletop.no
 Glossary: ``tau0`` reasoning time, ``tau`` decision time, ``r`` = ``ratio``, ``H`` =
 ``action_horizon``, ``k`` keyframe index into ``demo.scenes``.
 
-Design notes (measured on 1 CPU thread, see the task's report):
+Design notes (why the task looks as it does; the README's tabletop section has the numbers):
 
 - The default point-cloud encoder is the *semantic* :class:`.encoders.PaletteCloudEncoder`
   (groups by fixed (colour, height) anchors, positions also relative to the grasp point),
-  not a random grid PointNet: with the random one, a ``direct`` policy's open-loop action
-  direction (cosine to the expert's) reached only 0.25 after 2400 steps, 0.44 after 600
-  with the semantic one. Given the next keyframe's state as an oracle input, the same
-  network reaches 0.88 in 600 steps: inferring the subgoal from the scene is the hard part,
-  which is exactly what the latent chain is meant to carry.
-- ``observation`` exists because ``runs.train`` gives the task no variant: train ``direct``
-  with ``task=get_task("tabletop", observation="decision")`` (or ``task.for_config(cfg)``)
-  so that its x is the current observation, as the policy sees it at every decision.
-- ``ode_steps=3`` for the thought blocks (the action head keeps 10): with 10 the latent
-  policy ran at about 0.6x the direct policy's decisions per second, with 3 at about 0.9x;
-  at this size the generated chains were no worse with 3 steps than with 10 or 30.
-- ``standardise=True`` (default): the frozen encoders' raw outputs vary little across
-  scenes (per-feature variance across examples 0.017 image, 0.07 point cloud, 0.14 state),
-  and after 400 steps the point-cloud continuation loss sat at 86 % of its targets'
-  variance (0.061 vs 0.071: the mean prediction). With the fixed standardisers it falls to
-  19 % (0.12 vs 0.64; state 15 %), the teacher chain carries more of the action (open-loop
-  cosine with z* 0.50 -> 0.68; 0.86 after 1000 steps) and ``direct`` gains too (0.12 ->
-  0.24). The *generated* chain did not improve (0.16 -> 0.12, 0.07 after 1000 steps, below
-  a constant mean chain's 0.19): each generated block's error is still about 0.8x its
-  across-example variance, and the action head, trained on z* only, is not robust to it.
-  No policy succeeds at 400 steps (30 rollouts), ``direct`` included.
-- Status before standardisation, at the default preset (2000 steps, seed 0): the direct
-  policy succeeds in about
-  19 % of held-out rollouts, the latent policy in none. Read with the teacher chain z* it
-  predicts the expert's action direction as well as the direct policy (cosine 0.78 vs
-  0.81) and follows a swapped chain (0.06), so it uses its latents; the *generated* chain
-  is the bottleneck (0.24): the thought-block generator has not learned the scene -> next
-  keyframe mapping in this budget.
+  not a random grid PointNet, with which a ``direct`` policy hardly learned where to go.
+- ``standardise=True``: raw, the frozen encoders' outputs vary little across scenes, and a
+  continuation target of so little variance is never learned (the model predicts the mean).
+- x puts the instruction first. x is read causally; behind the observation, the image and
+  point-cloud tokens could not read which block and which pad the instruction names.
+- The chain is ``state, point cloud, image`` of the next keyframe (``step_order``): the state
+  block carries the subgoal pose the action stream needs most, and as z_1 it is generated from
+  x alone. With the image first its generated error was highest and it fed the other blocks.
+- The training demos are perturbed (DART, ``demo_noise``): on the expert's own path only,
+  policies drifted off it in closed loop and never came back.
+- ``GRASP_RADIUS`` and ``PUSH_MARGIN`` (scene / families) were widened after watching
+  rollouts (``rollout(..., record=True)``): policies closed the gripper 3-4 cm off a block
+  centre and missed, and lowered their fingers onto the block they were about to push.
+- ``patch=16``: 4 image tokens instead of 16; the random patch features carry little the
+  point cloud does not, and every token is paid for in all three packed passes.
+- ``flow_prediction="clean"`` for the thought blocks (:class:`unildr_lab.generators.FlowGenerator`):
+  with the velocity head the generator had not learned the keyframe state from x after 1000
+  steps (generated error about the variance of z*, i.e. the mean block); predicting the clean
+  block, trained on ``||z_hat - z*||^2``, learns it faster. ``experiments/tabletop_diagnose.py``
+  prints these errors for any checkpoint.
+- ``ode_steps=3`` for the thought blocks (the action head keeps 10), so that one reasoning
+  update every four decisions does not cost control rate.
+- 4000 training steps: both policies were still far from the expert at 1000-2000 steps.
 """
 
 from __future__ import annotations
