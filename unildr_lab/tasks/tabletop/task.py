@@ -420,8 +420,9 @@ class Tabletop:
                     ode_steps=3, action_steps=10, flow_prediction="clean")
 
     def train_preset(self) -> dict:
-        """TrainConfig fields of this toy, shared by every variant (1 CPU thread: about 4 min
-        for ``direct``, 14 min for ``unildr``, whose three packed passes cost ~3.4x per step)."""
+        """TrainConfig fields of this toy, shared by every variant (1 CPU thread, two runs at a
+        time: 7 min for ``direct``, 23.5 min for ``unildr``, whose three packed passes cost ~3.3x
+        per step)."""
         return dict(steps=4000, batch_size=32, lr=2e-3)
 
     # --- evaluation ----------------------------------------------------------------------
