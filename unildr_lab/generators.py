@@ -62,6 +62,11 @@ class FlowGenerator:
             raise ValueError(f"flow prediction must be one of {FLOW_PREDICTIONS}, got {prediction!r}")
         self.prediction = prediction
 
+    def head_target(self, noise: Tensor, data: Tensor) -> Tensor:
+        """What the head is trained to output for a path from ``noise`` to ``data``: v* or the
+        clean sample (the action head's target; thought blocks go through :meth:`loss`)."""
+        return flow.velocity_target(noise, data) if self.prediction == "velocity" else data
+
     def velocity(self, out: Tensor, z_t: Tensor, t: Tensor) -> Tensor:
         """The network's output (N, Q, d) at ``z_t`` (N, Q, d), time ``t`` (N,) -> velocity."""
         if self.prediction == "velocity":

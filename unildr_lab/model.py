@@ -28,7 +28,7 @@ from .chain import Example, validate_example
 from .config import UniLaDiRConfig
 from .embed import Embedder
 from .encoder import LatentEncoder
-from .generators import make_generator
+from .generators import FlowGenerator, make_generator
 from .heads import Heads
 from .masks import continuation_mask, diffusion_mask, prefix_mask, reconstruction_mask
 from .packing import Canvas, Packed
@@ -68,6 +68,7 @@ class UniLaDiR(nn.Module):
         self.embed = Embedder(cfg)
         self.heads = Heads(cfg)
         self.generator = make_generator(cfg.generator, cfg.flow_prediction)
+        self.action_flow = FlowGenerator(cfg.action_prediction)   # the action head is always flow
         self.encoder = (LatentEncoder(cfg, self.backbone, self.embed.features)
                         if cfg.reasoning else None)
         if cfg.reasoning and cfg.schedule == "separate-stage":
@@ -176,8 +177,7 @@ class UniLaDiR(nn.Module):
             a = torch.stack([ex.output.data for ex in examples]).to(canvas.like)   # (B, H, A)
             eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
             act_in = self.embed.actions(flow.interpolate(eps, a, t), t)           # (B, H, D)
-            act_v = (flow.velocity_target(eps, a) if cfg.action_prediction == "velocity"
-                     else a)                    # the head's target: v* or the clean chunk (B, H, A)
+            act_v = self.action_flow.head_target(eps, a)   # v* or the clean chunk (B, H, A)
         # Walk the layouts once, collecting where each source goes; then embed each source in
         # one call and place it in one piece (per-segment slices would cost a node each).
         x_at, clean_at, clean_src, text_at, text_ids, out_at, out_ids = [], [], [], [], [], [], []

@@ -107,7 +107,7 @@ def _continuation(model: UniLaDiR, examples, z_star, xs) -> tuple[Tensor, Tensor
         a = torch.stack([ex.output.data for ex in examples]).to(emb.latent_in.weight)  # (B, H, A)
         eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
         act_in = emb.actions(flow.interpolate(eps, a, t), t)                   # (B, H, D)
-        act_v = flow.velocity_target(eps, a) if cfg.action_prediction == "velocity" else a
+        act_v = model.action_flow.head_target(eps, a)                          # (B, H, A)
     h0 = xs[0]
     text_sum, cont_sum, count = h0.new_zeros(()), h0.new_zeros(()), 0
     # target stream of step i (2..K) reads x and the clean blocks < i

@@ -24,7 +24,6 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from .chain import Example
-from .generators import FlowGenerator
 from .vocab import EOT, SOT
 
 
@@ -237,7 +236,7 @@ def decode_output(model, prefix: Prefix, examples: list[Example],
         h = prefix.read(emb, step)
         return model.heads.action(h[:, C:])
 
-    return None, FlowGenerator(cfg.action_prediction).sample(predict, noise, cfg.action_steps, "euler")
+    return None, model.action_flow.sample(predict, noise, cfg.action_steps, "euler")
 
 
 def _stop_prob(model, h: Tensor) -> Tensor:
