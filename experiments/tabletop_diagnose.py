@@ -36,6 +36,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--n", type=int, default=300)
     ap.add_argument("--data-seed", type=int, default=10_000)
+    ap.add_argument("--ode-steps", type=int, default=None,
+                    help="Euler steps per thought block (default: the model's ode_steps)")
     args = ap.parse_args(argv)
     model, task, _ = load_run(args.checkpoint)
     model.eval()
@@ -43,7 +45,7 @@ def main(argv: list[str] | None = None) -> None:
     y = torch.stack([e.output.data for e in ex])                                  # (n, H, 7)
     moving = y[:, 0, :3].norm(dim=1) > 0.3
     with torch.no_grad():
-        gen = generate(model, ex, generator=torch.Generator().manual_seed(0))
+        gen = generate(model, ex, steps=args.ode_steps, generator=torch.Generator().manual_seed(0))
     cos = _cos(gen.actions, y)
     print(f"{args.checkpoint}: {int(moving.sum())} of {args.n} frames move")
     print(f"action cosine (generated chain): {cos[moving].mean():.3f}")

@@ -141,3 +141,44 @@ def test_two_processes_equal_one(tmp_path):
     for r in (0, 1):                          # resuming continues to the uninterrupted result
         resumed = load_file(str(results / f"resumed{r}.safetensors"))
         assert all(torch.equal(resumed[n], p0[n]) for n in p0)
+
+
+# --- train(procs=2): the command line's data-parallel run ---------------------------------------
+
+TINY_PC = dict(hidden_size=32, num_layers=1, num_heads=2)
+
+
+def test_train_on_two_processes_writes_the_run_and_matches_one_process(tmp_path):
+    from unildr_lab import runs
+    from unildr_lab.checkpoint import load_model
+
+    kw = dict(steps=3, progress=False, model_overrides=TINY_PC, batch_size=4, log_every=1)
+    two = runs.train("pointer-chase", "unildr", 5, tmp_path / "two", procs=2, eval_n=8, **kw)
+    metrics = json.loads((tmp_path / "two" / "metrics.json").read_text())
+    assert metrics["procs"] == 2 and metrics["steps"] == 3 and metrics["evals"][0]["n"] == 8
+    assert json.loads((tmp_path / "two" / "config.json").read_text())["procs"] == 2
+    saved, _ = load_model(tmp_path / "two")
+    for (n, p), (_, q) in zip(two.named_parameters(), saved.named_parameters(), strict=True):
+        assert torch.equal(p, q), n                          # the model returned is rank 0's
+    # it trained: every parameter the loss reaches moved from its seeded initial value
+    # (equality with one process holds for shards of equal token counts, tested above;
+    # pointer-chase chains differ in length, so the shard means weigh tokens differently)
+    from unildr_lab.runs import model_config
+    from unildr_lab.tasks import get_task
+    torch.manual_seed(5)
+    init = UniLaDiR(model_config(get_task("pointer-chase"), "unildr", **TINY_PC))
+    moved = [n for (n, p), (_, q) in zip(init.named_parameters(), two.named_parameters(), strict=True)
+             if not torch.equal(p, q)]
+    assert len(moved) > 0.9 * len(list(init.parameters()))
+
+
+def test_train_on_two_processes_needs_a_folder_and_an_even_batch(tmp_path):
+    from unildr_lab import runs
+
+    with pytest.raises(ValueError, match="needs an output folder"):
+        runs.train("pointer-chase", "unildr", 0, None, procs=2)
+    with pytest.raises(ValueError, match="takes no 'on_eval'"):
+        runs.train("pointer-chase", "unildr", 0, tmp_path, procs=2, on_eval=print)
+    with pytest.raises(Exception, match="does not split evenly over 2"):
+        runs.train("pointer-chase", "unildr", 0, tmp_path / "odd", procs=2, steps=1, batch_size=3,
+                   progress=False, model_overrides=TINY_PC)

@@ -144,6 +144,55 @@ def test_encoding_is_independent_of_packing():
             torch.testing.assert_close(zb, alone, rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("output", ["text", "action"])
+def test_sharing_rows_changes_no_loss_term(monkeypatch, output):
+    """Training packs short examples into shared rows (block-diagonal masks, packing.Canvas);
+    every loss term and gradient equals that of one example per row."""
+    import unildr_lab.encoder
+    import unildr_lab.model
+    from unildr_lab.packing import Canvas
+
+    kw = dict(output="action", mot=True, action_horizon=3) if output == "action" else {}
+    data = batch((0, 1, 2, 3, 4, 1, 0), seed=5, **({"output": "action"} if kw else {}))
+
+    def run(pack: bool):
+        class Rows(Canvas):
+            def __init__(self, *a, **k):
+                super().__init__(*a, **k, pack=pack)
+                seen.append((self.B, self.R))
+        for mod in (unildr_lab.model, unildr_lab.encoder):
+            monkeypatch.setattr(mod, "Canvas", Rows)
+        model = model_for(seed=2, **kw)
+        torch.manual_seed(9)
+        terms = model.loss(data)
+        terms.total.backward()
+        return terms, {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
+
+    seen: list[int] = []
+    (packed, g_packed), rows_packed = run(True), list(seen)
+    seen.clear()
+    (alone, g_alone), rows_alone = run(False), list(seen)
+    assert all(r == b for b, r in rows_alone)
+    assert sum(r for _, r in rows_packed) < sum(b for b, _ in rows_alone)
+    for key in ("cont", "out", "stop", "diff", "total"):
+        torch.testing.assert_close(getattr(packed, key), getattr(alone, key), rtol=1e-5, atol=1e-6)
+    assert g_packed.keys() == g_alone.keys()
+    for n in g_alone:
+        torch.testing.assert_close(g_packed[n], g_alone[n], rtol=1e-4, atol=1e-6, msg=n)
+
+
+def test_first_fit_packs_longest_first_without_overflow():
+    from unildr_lab.packing import first_fit
+
+    row, offset = first_fit([5, 2, 3, 1, 4], capacity=5)
+    assert (row, offset) == ([0, 2, 2, 1, 1], [0, 3, 0, 4, 0])     # 5 | 4 1 | 3 2
+    for r in set(row):
+        items = sorted((offset[b], offset[b] + n) for b, n in enumerate([5, 2, 3, 1, 4]) if row[b] == r)
+        assert items[-1][1] <= 5 and all(a[1] <= b[0] for a, b in zip(items, items[1:], strict=False))
+    with pytest.raises(ValueError, match="does not fit a row of 4"):
+        first_fit([5, 2], capacity=4)
+
+
 def test_decode_is_independent_of_batching():
     model = model_for().eval()
     data = batch((3, 0, 2), seed=4)

@@ -83,7 +83,7 @@ class Example:
 
 
 def _check_tensor(where: str, modality: str, t: Tensor, feature_dims: dict[str, int],
-                  vocab_size: int | None) -> None:
+                  vocab_size: int | None, values: bool = True) -> None:
     if not isinstance(t, Tensor):
         raise ChainError(f"{where}: data must be a torch.Tensor, got {type(t).__name__}")
     if t.shape[0] == 0:
@@ -92,7 +92,7 @@ def _check_tensor(where: str, modality: str, t: Tensor, feature_dims: dict[str, 
         if t.dim() != 1 or t.dtype not in (torch.int64, torch.int32):
             raise ChainError(f"{where}: text must be a 1-D integer tensor of token ids, "
                              f"got shape {tuple(t.shape)} dtype {t.dtype}")
-        if vocab_size is not None and (int(t.min()) < 0 or int(t.max()) >= vocab_size):
+        if values and vocab_size is not None and (int(t.min()) < 0 or int(t.max()) >= vocab_size):
             raise ChainError(f"{where}: token id out of range [0, {vocab_size})")
         return
     if t.dim() != 2:
@@ -104,45 +104,65 @@ def _check_tensor(where: str, modality: str, t: Tensor, feature_dims: dict[str, 
     if t.shape[1] != want:
         raise ChainError(f"{where}: {modality} features have width {t.shape[1]}, "
                          f"the model expects {want}")
-    if not torch.isfinite(t).all():
+    if values and not torch.isfinite(t).all():
         raise ChainError(f"{where}: {modality} features contain NaN or inf")
 
 
 def validate_example(ex: Example, feature_dims: dict[str, int], vocab_size: int | None = None,
-                     max_steps: int | None = None, action_dim: int | None = None) -> None:
-    """Raise :class:`ChainError` naming the first problem of ``ex``; return None if it is usable."""
+                     max_steps: int | None = None, action_dim: int | None = None,
+                     values: bool = True) -> None:
+    """Raise :class:`ChainError` naming the first problem of ``ex``; return None if it is usable.
+
+    ``values=False`` checks only structure, types and shapes, not the values (token ids in
+    range, features finite): for callers that check the values of a whole batch at once
+    (:func:`values_ok`) and come back with ``values=True`` only to name a bad example."""
     if not ex.inputs:
         raise ChainError("example has an empty task input x")
     for j, p in enumerate(ex.inputs):
         if p.modality not in MODALITIES:
             raise ChainError(f"input piece {j}: unknown modality '{p.modality}' "
                              f"(allowed: {', '.join(MODALITIES)})")
-        _check_tensor(f"input piece {j}", p.modality, p.data, feature_dims, vocab_size)
+        _check_tensor(f"input piece {j}", p.modality, p.data, feature_dims, vocab_size, values)
     if max_steps is not None and ex.n_steps > max_steps:
         raise ChainError(f"chain has {ex.n_steps} steps, more than max_blocks={max_steps}")
     for i, s in enumerate(ex.steps, start=1):
         if s.modality not in MODALITIES:
             raise ChainError(f"step {i}: unknown modality '{s.modality}' "
                              f"(allowed: {', '.join(MODALITIES)})")
-        _check_tensor(f"step {i} features", s.modality, s.features, feature_dims, vocab_size)
-        _check_tensor(f"step {i} target", s.modality, s.gt, feature_dims, vocab_size)
+        _check_tensor(f"step {i} features", s.modality, s.features, feature_dims, vocab_size, values)
+        _check_tensor(f"step {i} target", s.modality, s.gt, feature_dims, vocab_size, values)
     for j, p in enumerate(ex.output_context):
         if p.modality not in MODALITIES:
             raise ChainError(f"output context piece {j}: unknown modality '{p.modality}'")
-        _check_tensor(f"output context piece {j}", p.modality, p.data, feature_dims, vocab_size)
+        _check_tensor(f"output context piece {j}", p.modality, p.data, feature_dims, vocab_size, values)
     y = ex.output
     if ex.output_context and y.modality != "action":
         raise ChainError("output_context is only read by an action output")
     if y.modality not in OUTPUTS:
         raise ChainError(f"output: unknown modality '{y.modality}' (allowed: {', '.join(OUTPUTS)})")
     if y.modality == "text":
-        _check_tensor("output", "text", y.data, feature_dims, vocab_size)
+        _check_tensor("output", "text", y.data, feature_dims, vocab_size, values)
     else:
         a = y.data
         if a.dim() != 2 or (action_dim is not None and a.shape[1] != action_dim):
             raise ChainError(f"output: actions must have shape (H, {action_dim}), got {tuple(a.shape)}")
-        if not torch.isfinite(a).all():
+        if values and not torch.isfinite(a).all():
             raise ChainError("output: actions contain NaN or inf")
+
+
+def values_ok(examples: list[Example], vocab_size: int | None) -> bool:
+    """Whether every token id of ``examples`` is in ``[0, vocab_size)`` and every feature and
+    action is finite, checked with one reduction per kind instead of one per tensor."""
+    ids, feats = [], []
+    for ex in examples:
+        pieces = [*ex.inputs, *ex.output_context, ex.output]
+        for t in [p.data for p in pieces] + [u for s in ex.steps for u in (s.features, s.gt)]:
+            (ids if not t.is_floating_point() else feats).append(t.reshape(-1))
+    if ids and vocab_size is not None:
+        lo, hi = torch.aminmax(torch.cat(ids))
+        if int(lo) < 0 or int(hi) >= vocab_size:
+            return False
+    return not feats or bool(torch.isfinite(torch.cat(feats)).all())
 
 
 def finite_or_raise(name: str, x: Tensor) -> Tensor:

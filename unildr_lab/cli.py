@@ -21,11 +21,12 @@ def _cmd_train(args) -> int:
     task = get_task(args.task, path=args.data) if args.data else None
     train(args.task, args.variant, args.seed, out, steps=args.steps, backbone=args.backbone,
           resume=args.resume, progress=not args.quiet, eval_n=args.eval_n, janus_path=args.janus_path,
-          task=task, **extra)
+          task=task, procs=args.procs, **extra)
     metrics = json.loads((out / "metrics.json").read_text())
     last = metrics["history"][-1] if metrics["history"] else {}
+    on = f" on {args.procs} processes" if args.procs > 1 else ""
     print(f"trained {args.task}/{args.variant} seed {args.seed}: {metrics['steps']} steps in "
-          f"{metrics['train_seconds']:.1f} s, final loss {last.get('total', float('nan')):.4f} -> {out}")
+          f"{metrics['train_seconds']:.1f} s{on}, final loss {last.get('total', float('nan')):.4f} -> {out}")
     return 0
 
 
@@ -130,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="output folder")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     t.add_argument("--eval-n", type=_count(0), default=0, help="evaluate on N held-out examples at the end")
+    t.add_argument("--procs", type=_count(1), default=1,
+                   help="train data parallel in N local processes of one thread each (gloo, 127.0.0.1)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_train)
 

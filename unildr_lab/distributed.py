@@ -158,12 +158,12 @@ class DistributedTrainer(Trainer):
 
     def __init__(self, model: nn.Module, cfg, batch_fn, loss_fn, out=None, eval_fn=None,
                  extra_config=None, on_step=None, env: DistEnv | None = None,
-                 example_noise: bool = True):
+                 example_noise: bool = True, on_eval=None):
         self.env = env or init_distributed()
         self._global_batch, self._loss_fn = batch_fn, loss_fn
         cfg = replace(cfg, progress=cfg.progress and self.env.is_main)
         super().__init__(model, cfg, self._shard, self._sharded_loss, out, eval_fn,
-                         extra_config, on_step)
+                         extra_config, on_step, on_eval)
         self.noise = None
         if example_noise and hasattr(model, "generator"):
             self.noise = model.generator = ExampleNoise(getattr(model.generator, "inner", model.generator))
@@ -209,35 +209,12 @@ class DistributedTrainer(Trainer):
 def train_distributed(task_name: str, variant: str, seed: int, out, steps: int | None = None,
                       backbone: str = "tiny", resume: bool = False, progress: bool = True,
                       **train_overrides):
-    """:func:`unildr_lab.runs.train`, data parallel over the processes of this launch."""
-    from dataclasses import asdict
-    from pathlib import Path
+    """:func:`unildr_lab.runs.train` as one rank of this launch (it reads the launch from the
+    environment: a :class:`DistributedTrainer` when ``WORLD_SIZE > 1``)."""
+    from .runs import train
 
-    from .checkpoint import write_json
-    from .model import UniLaDiR
-    from .runs import method_loss, model_config, stage_switch
-    from .tasks import get_task
-    from .train import TrainConfig
-
-    env = init_distributed()
-    task = get_task(task_name)
-    torch.manual_seed(seed)
-    model = UniLaDiR(model_config(task, variant, backbone))
-    tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
-                          **({"steps": steps} if steps else {}), **train_overrides})
-    trainer = DistributedTrainer(
-        model, tcfg, batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
-        loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
-        on_step=stage_switch(tcfg.steps), env=env,
-        extra_config={"task": task.name, "variant": variant, "seed": seed,
-                      "task_config": asdict(task.cfg), "world_size": env.world_size})
-    res = trainer.fit(resume=resume)
-    if env.is_main and out is not None:
-        write_json(Path(out) / "metrics.json", {"task": task.name, "variant": variant, "seed": seed,
-                                                "steps": res.step, "train_seconds": res.seconds,
-                                                "world_size": env.world_size,
-                                                "history": res.history})
-    if env.world_size > 1:
+    model = train(task_name, variant, seed, out, steps, backbone, resume, progress, **train_overrides)
+    if dist.is_initialized():
         dist.destroy_process_group()
     return model
 

@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from . import flow
 from .backbones import build_backbone
-from .chain import Example, validate_example
+from .chain import Example, validate_example, values_ok
 from .config import UniLaDiRConfig
 from .embed import Embedder
 from .encoder import LatentEncoder
@@ -78,13 +78,21 @@ class UniLaDiR(nn.Module):
 
     # --- input checks --------------------------------------------------------------------
     def validate(self, examples: list[Example]) -> None:
-        cfg = self.cfg
+        """Raise naming the first unusable example. Structure and shapes are checked per
+        example, the values (ids in range, finite features) once for the whole batch; only a
+        batch with a bad value is walked again, value by value, to name the example."""
         if not examples:
             raise ValueError("empty batch: no examples")
+        self._validate_each(examples, values=False)
+        if not values_ok(examples, self.cfg.vocab_size):
+            self._validate_each(examples, values=True)
+
+    def _validate_each(self, examples: list[Example], values: bool) -> None:
+        cfg = self.cfg
         for j, ex in enumerate(examples):
             try:
                 validate_example(ex, cfg.feature_dims, cfg.vocab_size, cfg.max_blocks,
-                                 cfg.action_dim)
+                                 cfg.action_dim, values)
             except ValueError as err:
                 raise type(err)(f"example {j}: {err}") from None
             if ex.output.modality != cfg.output:

@@ -1,25 +1,34 @@
-"""Assembling packed batches: per-example layouts -> one padded ``(B, L, D)`` tensor.
+"""Assembling packed batches: per-example layouts -> one ``(R, L, D)`` tensor of rows.
 
 Each example of a batch has its own layout (its own K and segment lengths). The model
 computes the embeddings of every segment (batched by source), *puts* them on a
-:class:`Canvas` at ``(example, start)``, and the canvas stacks them, together with the
-per-example masks (padded by :func:`unildr_lab.masks.pad_masks`), the inference position
-ids and the expert ids of a mixture-of-transformers.
+:class:`Canvas` at ``(example, start)``, and the canvas lays them out in rows, together with
+the masks, the inference position ids and the expert ids of a mixture-of-transformers.
+
+Rows: with ``pack=True`` (training) several short examples share a row of length
+``L = max L_b`` (first fit, longest first) and the row's mask is block-diagonal: each
+example's own mask on its block, nothing across blocks, padding reads only itself. A token
+sees exactly what it sees alone, at the same position ids, so the pass computes the same
+function of each example; the backbone just processes fewer padding tokens (about 30 % of
+a pointer-chase batch padded one example per row). ``pack=False``: one example per row.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import torch
 from torch import Tensor
 
-from .masks import Segment, inference_positions, pad_masks
+from .masks import Segment, inference_positions
 
 
 @dataclass
 class Packed:
-    """One packed pass. embeds (B, L, D); mask (B, L, L); positions, experts (B, L); valid (B, L)."""
+    """One packed pass. embeds (R, L, D); mask (R, L, L); positions, experts, valid (R, L).
+
+    ``segments[b]`` is example b's layout; it starts at ``(row[b], offset[b])``."""
 
     embeds: Tensor
     mask: Tensor
@@ -27,28 +36,59 @@ class Packed:
     experts: Tensor
     valid: Tensor
     segments: list[list[Segment]]
+    row: list[int]
+    offset: list[int]
 
     @property
     def length(self) -> int:
         return int(self.embeds.shape[1])
 
 
+def first_fit(lengths: list[int], capacity: int) -> tuple[list[int], list[int]]:
+    """Place items of ``lengths`` in rows of ``capacity``: longest first, each in the first row
+    with room. Returns ``(row, offset)`` of every item, in the order given."""
+    if max(lengths) > capacity:
+        raise ValueError(f"an example of {max(lengths)} tokens does not fit a row of {capacity}")
+    row, offset = [0] * len(lengths), [0] * len(lengths)
+    fill: list[int] = []
+    for b in sorted(range(len(lengths)), key=lambda j: -lengths[j]):     # stable: ties keep order
+        r = next((r for r, used in enumerate(fill) if used + lengths[b] <= capacity), len(fill))
+        if r == len(fill):
+            fill.append(0)
+        row[b], offset[b] = r, fill[r]
+        fill[r] += lengths[b]
+    return row, offset
+
+
+@lru_cache(maxsize=4096)
+def _positions(segments: tuple[Segment, ...]) -> Tensor:
+    return inference_positions(list(segments))
+
+
 class Canvas:
     def __init__(self, layouts: list[tuple[Tensor, list[Segment]]], hidden: int,
-                 like: Tensor):
+                 like: Tensor, pack: bool = True):
         self.masks = [m for m, _ in layouts]
-        self.segments = [s for _, s in layouts]
-        self.L = max(m.shape[0] for m in self.masks)
+        self.segments = [list(s) for _, s in layouts]
+        lengths = [m.shape[0] for m in self.masks]
+        self.L = max(lengths)
+        if pack:
+            self.row, self.offset = first_fit(lengths, self.L)
+        else:
+            self.row, self.offset = list(range(len(lengths))), [0] * len(lengths)
+        self.R = max(self.row) + 1
         self.B = len(layouts)
         self.D = hidden
         self.like = like
         self._rows: list[int] = []
         self._parts: list[Tensor] = []
-        self.experts = torch.zeros(self.B, self.L, dtype=torch.long)
+        self.experts = torch.zeros(self.R, self.L, dtype=torch.long)
 
     def flat(self, b: int, start: int, n: int) -> range:
-        """Flat row indices ``b * L + start + arange(n)`` into a ``(B * L, ...)`` view."""
-        return range(b * self.L + start, b * self.L + start + n)
+        """Flat row indices of positions ``start .. start + n - 1`` of example b in the
+        ``(R * L, ...)`` view of the rows."""
+        first = self.row[b] * self.L + self.offset[b] + start
+        return range(first, first + n)
 
     def rows(self, spans: list[tuple[int, int, int]], device=None) -> Tensor:
         """Flat row indices of ``spans = [(b, start, n)]``, back to back: (sum n,) int64."""
@@ -70,20 +110,27 @@ class Canvas:
         if emb.shape != (total, self.D):
             raise ValueError(f"embeddings of {len(spans)} pieces have shape {tuple(emb.shape)}, "
                              f"expected ({total}, {self.D})")
+        experts = self.experts.view(-1)
         for b, start, n in spans:
-            self._rows.extend(self.flat(b, start, n))
+            rows = self.flat(b, start, n)
+            self._rows.extend(rows)
             if expert:
-                self.experts[b, start: start + n] = expert
+                experts[rows.start: rows.stop] = expert
         self._parts.append(emb)
 
     def build(self) -> Packed:
-        flat = self.like.new_zeros(self.B * self.L, self.D)
+        R, L = self.R, self.L
+        flat = self.like.new_zeros(R * L, self.D)
         rows = torch.tensor(self._rows, dtype=torch.long, device=flat.device)
         flat = flat.index_copy(0, rows, torch.cat(self._parts).to(flat.dtype))
-        mask, valid = pad_masks(self.masks)
-        positions = torch.zeros(self.B, self.L, dtype=torch.long)
-        for b, segs in enumerate(self.segments):
-            positions[b, : segs[-1].stop] = inference_positions(segs)
+        mask = torch.eye(L, dtype=torch.bool).repeat(R, 1, 1)       # padding reads only itself
+        valid = torch.zeros(R, L, dtype=torch.bool)
+        positions = torch.zeros(R, L, dtype=torch.long)
+        for m, segs, r, o in zip(self.masks, self.segments, self.row, self.offset, strict=True):
+            n = m.shape[0]
+            mask[r, o: o + n, o: o + n] = m
+            valid[r, o: o + n] = True
+            positions[r, o: o + n] = _positions(tuple(segs))
         dev = self.like.device
-        return Packed(flat.view(self.B, self.L, self.D), mask.to(dev), positions.to(dev),
-                      self.experts.to(dev), valid.to(dev), self.segments)
+        return Packed(flat.view(R, L, self.D), mask.to(dev), positions.to(dev),
+                      self.experts.to(dev), valid.to(dev), self.segments, self.row, self.offset)

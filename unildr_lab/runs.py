@@ -5,6 +5,8 @@ Used by the ``train`` / ``evaluate`` commands, by ``reproduce`` and by the noteb
 
 from __future__ import annotations
 
+import os
+import socket
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -54,7 +56,7 @@ def backbone_fields(backbone: str, janus_path: str | None) -> dict:
 def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int | None = None,
           backbone: str = "tiny", resume: bool = False, progress: bool = True,
           eval_n: int = 0, stop_at: int | None = None, task=None, janus_path: str | None = None,
-          model_overrides: dict | None = None, on_eval=None, **train_overrides):
+          model_overrides: dict | None = None, on_eval=None, procs: int = 1, **train_overrides):
     """Train one run; writes ``out/{model.safetensors, config.json, metrics.json}``. Returns the model.
 
     ``model_overrides`` replaces fields of the task's model preset (e.g. a smaller width in
@@ -63,8 +65,22 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     LM-head rows start from Janus's (:mod:`.backbones.janus_text`), and a task that takes an
     image encoder gets the backbone's SigLIP tower (:mod:`.backbones.janus_images`; this
     changes the ``task`` object passed in).
+
+    ``procs > 1`` trains data parallel in that many local processes of one thread each
+    (:mod:`.distributed`: gloo on 127.0.0.1, each process takes every ``procs``-th example of
+    the global batch, the flow noise is drawn per example so the split does not change it);
+    rank 0 writes ``out``, and the model returned is read back from it. Under ``torchrun``
+    (``WORLD_SIZE`` set) this process is one rank of such a run.
     """
     import torch
+
+    if procs > 1:
+        return _spawn(procs, dict(task_name=task_name, variant=variant, seed=seed, out=out, steps=steps,
+                                  backbone=backbone, resume=resume, progress=progress, eval_n=eval_n,
+                                  stop_at=stop_at, task=task, janus_path=janus_path,
+                                  model_overrides=model_overrides, on_eval=on_eval, **train_overrides))
+    from .distributed import DistributedTrainer, init_distributed
+    env = init_distributed()
 
     task = task or get_task(task_name)
     torch.manual_seed(seed)                          # the initial weights depend on the seed
@@ -85,19 +101,56 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
     eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None
-    trainer = Trainer(model, tcfg, batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
-                      loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
-                      eval_fn=eval_fn, on_step=stage_switch(tcfg.steps), on_eval=on_eval,
-                      extra_config={"task": task.name, "variant": variant, "seed": seed,
-                                    "task_config": asdict(task.cfg)})
+    extra = {"task": task.name, "variant": variant, "seed": seed, "task_config": asdict(task.cfg)}
+    kw = dict(batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
+              loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
+              eval_fn=eval_fn, on_step=stage_switch(tcfg.steps), on_eval=on_eval)
+    if env.world_size > 1:
+        trainer = DistributedTrainer(model, tcfg, env=env, **kw,
+                                     extra_config={**extra, "procs": env.world_size})
+    else:
+        trainer = Trainer(model, tcfg, **kw, extra_config=extra)
     t0 = time.perf_counter()
     res = trainer.fit(resume=resume, stop_at=stop_at)
-    if out is not None:
+    if out is not None and env.is_main:
         write_json(Path(out) / "metrics.json", {"task": task.name, "variant": variant, "seed": seed,
                                                 "steps": res.step, "train_seconds": res.seconds,
                                                 "wall_seconds": time.perf_counter() - t0,
+                                                "procs": env.world_size,
                                                 "history": res.history, "evals": res.evals})
     return model
+
+
+def _spawn(procs: int, kwargs: dict):
+    """:func:`train` in ``procs`` local processes (see its ``procs``); returns rank 0's model."""
+    import torch.multiprocessing as mp
+
+    if kwargs["out"] is None:
+        raise ValueError("train(procs > 1) needs an output folder: the processes hand the model back in it")
+    for name in ("task", "on_eval"):
+        if kwargs[name] is not None:
+            raise ValueError(f"train(procs > 1) takes no {name!r} object: each process builds its own")
+    if "WORLD_SIZE" in os.environ:
+        raise ValueError("train(procs > 1) inside a distributed launch (WORLD_SIZE is set)")
+    with socket.socket() as s:                       # a free port on the loopback interface
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.start_processes(_rank, args=(procs, port, kwargs), nprocs=procs, start_method="spawn")
+    return load_model(Path(kwargs["out"]))[0]
+
+
+def _rank(rank: int, procs: int, port: int, kwargs: dict) -> None:
+    import torch
+
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(procs), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    try:
+        train(**{**kwargs, "progress": kwargs["progress"] and rank == 0})
+    finally:
+        import torch.distributed as dist
+        if dist.is_initialized():
+            dist.destroy_process_group()
 
 
 def _summary(metrics: dict) -> dict:
