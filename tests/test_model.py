@@ -66,6 +66,7 @@ def test_defaults_follow_the_paper():
     (dict(lambda_diff=-1.0), "lambda_diff"),
     (dict(feature_dims={"audio": 4}), "unknown continuous modality 'audio'"),
     (dict(latent_target="frozen"), "needs encoding='separate'"),
+    (dict(predicted_chain=1.5), "predicted_chain must be in"),
 ])
 def test_config_validation(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -131,6 +132,42 @@ def test_latent_noise_perturbs_only_what_the_continuation_pass_reads_in_training
     torch.manual_seed(7)
     b = noisy.loss(data)
     torch.testing.assert_close(a.total, b.total, rtol=0, atol=0)                # never outside training
+
+
+@pytest.mark.parametrize("gen,pred", [("flow", "velocity"), ("flow", "clean"), ("l2", "velocity")])
+def test_predicted_chain_feeds_the_generators_own_estimates_to_the_continuation_pass(gen, pred):
+    data = batch((2, 3, 1, 2))
+    kw = dict(generator=gen, flow_prediction=pred)
+
+    def grads(p: float):
+        model = model_for(predicted_chain=p, **kw)
+        torch.manual_seed(7)
+        model.loss(data).total.backward()
+        return model, model.encoder.paths["unified"].out.weight.grad
+
+    _, g0 = grads(0.0)
+    model, g1 = grads(1.0)
+    assert g0 is not None and g0.abs().sum() > 0              # z* reaches L_cont through pass 2 ...
+    assert g1 is None or g1.abs().sum() == 0                  # ... not when pass 2 reads sg(z_hat)
+    z, xs = model.encode(data), model._x_embeds(data)
+    torch.manual_seed(3)
+    loss, z_hat = model._diffusion(data, z, xs, estimates=True)
+    assert [h.shape for h in z_hat] == [b.shape for b in z] and not any(h.requires_grad for h in z_hat)
+    torch.manual_seed(3)
+    torch.testing.assert_close(loss, model._diffusion(data, z, xs), rtol=0, atol=0)
+    if gen == "flow":      # the estimate is the clean block the head implies at (z_t, t)
+        torch.manual_seed(3)
+        nb = model.generator.training_inputs(torch.cat(z))
+        est = model.generator.estimate(torch.cat(z_hat).new_zeros(nb.z_in.shape), nb)
+        want = nb.z_in if pred == "velocity" else torch.zeros_like(nb.z_in)   # v_hat = 0 / z_hat = 0
+        torch.testing.assert_close(est, want)
+    model.eval()                                              # never outside training
+    torch.manual_seed(7)
+    a = model.loss(data)
+    plain = model_for(**kw).eval()
+    plain.load_state_dict(model.state_dict())
+    torch.manual_seed(7)
+    torch.testing.assert_close(a.total, plain.loss(data).total, rtol=0, atol=0)
 
 
 def test_encoding_is_independent_of_packing():

@@ -44,6 +44,8 @@ class UniLaDiRConfig:
     d_latent: int = 512               # width of a thought token (paper: 512)
     latent_norm: bool = True          # z* = LayerNorm(W_out h): unit-scale tokens for the flow
     latent_noise: float = 0.0         # training only: std of noise on z* where pass 2 reads it
+    predicted_chain: float = 0.0      # training only: fraction of examples whose pass 2 reads the
+                                      # generator's own estimates sg(z_hat) instead of z* (model.loss)
     max_blocks: int = 8
     # the method and its ablations (SPEC §3.4); each field selects a small strategy
     reasoning: bool = True            # False = the `direct` baseline (K = 0)
@@ -88,6 +90,8 @@ class UniLaDiRConfig:
         for name in ("lambda_y", "lambda_diff", "lambda_stop", "latent_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"UniLaDiRConfig.{name} must be >= 0")
+        if not 0 <= self.predicted_chain <= 1:
+            raise ValueError(f"UniLaDiRConfig.predicted_chain must be in [0, 1], got {self.predicted_chain}")
         for m, width in self.feature_dims.items():
             if m not in CONTINUOUS:
                 raise ValueError(f"feature_dims has unknown continuous modality {m!r} "

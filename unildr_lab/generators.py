@@ -92,6 +92,13 @@ class FlowGenerator:
         z_star = nb.z_in.float() + left * nb.target.float()
         return F.mse_loss(pred.float(), z_star)
 
+    def estimate(self, pred: Tensor, nb: NoisyBlocks) -> Tensor:
+        """The clean block the head's output ``pred`` at the training inputs implies:
+        ``z_hat`` itself, or ``z_t + (1 - t) v_hat`` for the velocity head. (N, Q, d)"""
+        if self.prediction == "clean":
+            return pred
+        return nb.z_in + (1 - nb.t).reshape(-1, *([1] * (pred.dim() - 1))) * pred
+
     def sample(self, predict: Predict, noise: Tensor, steps: int, method: str,
                return_trajectory: bool = False) -> Tensor:
         def velocity(z: Tensor, t: Tensor) -> Tensor:
@@ -118,6 +125,12 @@ class RegressionGenerator:
         if self.name == "l2":
             return F.mse_loss(pred.float(), target)
         return (1 - F.cosine_similarity(pred.float(), target, dim=-1)).mean()
+
+    def estimate(self, pred: Tensor, nb: NoisyBlocks) -> Tensor:
+        """The block the regression predicts (for ``cosine``, on the latent sphere as sampled)."""
+        if self.name == "cosine":
+            return F.normalize(pred, dim=-1) * math.sqrt(pred.shape[-1])
+        return pred
 
     def sample(self, predict: Predict, noise: Tensor, steps: int, method: str,
                return_trajectory: bool = False) -> Tensor:

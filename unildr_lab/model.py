@@ -276,11 +276,14 @@ class UniLaDiR(nn.Module):
         return cont, out, stop
 
     # --- pass 3: diffusion ---------------------------------------------------------------
-    def _diffusion(self, examples, z_star, xs) -> Tensor:
+    def _diffusion(self, examples, z_star, xs, estimates: bool = False):
+        """``L_diff``; with ``estimates``, also the generator's clean estimate of every block,
+        detached, one (K_b, Q, d) per example: ``(loss, [z_hat_b])``."""
         cfg = self.cfg
         Ks = [z.shape[0] for z in z_star]
         if sum(Ks) == 0:
-            return self.embed.latent_in.weight.new_zeros(())
+            zero = self.embed.latent_in.weight.new_zeros(())
+            return (zero, [z.detach() for z in z_star]) if estimates else zero
         z_all = torch.cat([z for z in z_star if z.shape[0]])                 # (N, Q, d)
         nb = self.generator.training_inputs(z_all)                           # sg(z*) inside
         noisy = self.embed.block(nb.z_in, "noisy", nb.t)                     # (N, Q, D)
@@ -301,7 +304,11 @@ class UniLaDiR(nn.Module):
             canvas.put_spans(spans[kind], blocks[torch.tensor(src[kind])].reshape(-1, cfg.hidden_size))
         h = self._run(canvas.build())
         pred = self.heads.velocity(h[canvas.rows(spans["noisy"], h.device).view(-1, cfg.n_query)])
-        return self.generator.loss(pred, nb)
+        loss = self.generator.loss(pred, nb)
+        if not estimates:
+            return loss
+        z_hat = self.generator.estimate(pred.detach(), nb).to(z_all.dtype)        # (N, Q, d)
+        return loss, list(z_hat.split(Ks))
 
     # --- the joint objective -------------------------------------------------------------
     def loss(self, examples: list[Example], diffusion: bool = True,
@@ -315,8 +322,16 @@ class UniLaDiR(nn.Module):
         cfg = self.cfg
         z_star = self.encode(examples)
         xs = self._x_embeds(examples)
-        cont, out, stop = self._continuation(examples, z_star, xs)
-        diff = self._diffusion(examples, z_star, xs) if diffusion and cfg.reasoning else cont * 0
+        if self.training and cfg.predicted_chain and diffusion and cfg.reasoning:
+            # pass 3 first: a random part of the batch reads its own predicted chain in pass 2,
+            # so the action stream and the targets also learn from chains like generated ones
+            diff, z_hat = self._diffusion(examples, z_star, xs, estimates=True)
+            pick = (torch.rand(len(examples)) < cfg.predicted_chain).tolist()
+            z_read = [zh if p else z for z, zh, p in zip(z_star, z_hat, pick, strict=True)]
+            cont, out, stop = self._continuation(examples, z_read, xs)
+        else:
+            cont, out, stop = self._continuation(examples, z_star, xs)
+            diff = self._diffusion(examples, z_star, xs) if diffusion and cfg.reasoning else cont * 0
         total = cont + cfg.lambda_y * out + cfg.lambda_stop * stop + cfg.lambda_diff * diff
         return LossTerms(cont, out, stop, diff, total)
 
