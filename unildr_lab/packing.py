@@ -35,7 +35,7 @@ class Packed:
     positions: Tensor
     experts: Tensor
     valid: Tensor
-    segments: list[list[Segment]]
+    segments: list[tuple[Segment, ...]]
     row: list[int]
     offset: list[int]
 
@@ -69,7 +69,7 @@ class Canvas:
     def __init__(self, layouts: list[tuple[Tensor, list[Segment]]], hidden: int,
                  like: Tensor, pack: bool = True):
         self.masks = [m for m, _ in layouts]
-        self.segments = [list(s) for _, s in layouts]
+        self.segments = [tuple(s) for _, s in layouts]
         lengths = [m.shape[0] for m in self.masks]
         self.L = max(lengths)
         if pack:
@@ -130,7 +130,7 @@ class Canvas:
             n = m.shape[0]
             mask[r, o: o + n, o: o + n] = m
             valid[r, o: o + n] = True
-            positions[r, o: o + n] = _positions(tuple(segs))
+            positions[r, o: o + n] = _positions(segs)
         dev = self.like.device
         return Packed(flat.view(R, L, self.D), mask.to(dev), positions.to(dev),
                       self.experts.to(dev), valid.to(dev), self.segments, self.row, self.offset)
