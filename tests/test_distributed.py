@@ -116,6 +116,24 @@ def test_example_noise_does_not_depend_on_the_split():
         noise.training_inputs(z)
 
 
+def test_example_noise_with_diffusion_samples_keeps_the_first_draw_and_the_split():
+    """M draws per block, copy-major: draw 0 is the single-sample draw, and a shard gets the
+    same draws of its blocks as the whole batch."""
+    torch.manual_seed(0)
+    noise = ExampleNoise(UniLaDiR(UniLaDiRConfig(**CFG)).generator)
+    z = torch.randn(4, 4, 16)
+    noise.seeds = [11, 12, 13, 14]
+    one, three = noise.training_inputs(z), noise.training_inputs(z, 3)
+    assert three.z_in.shape == (12, 4, 16) and three.t.shape == (12,)
+    assert torch.equal(three.z_in[:4], one.z_in) and torch.equal(three.t[:4], one.t)
+    assert not torch.equal(three.t[4:8], one.t)                      # later draws are new ones
+    noise.seeds = [12, 14]
+    part = noise.training_inputs(z[[1, 3]], 3)
+    rows = [1, 3, 5, 7, 9, 11]
+    assert torch.equal(part.z_in, three.z_in[rows]) and torch.equal(part.t, three.t[rows])
+    torch.testing.assert_close(part.target, three.target[rows])
+
+
 def test_two_processes_equal_one(tmp_path):
     out, results = tmp_path / "ckpt", tmp_path / "results"
     results.mkdir()

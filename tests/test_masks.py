@@ -23,12 +23,13 @@ class Label(NamedTuple):
     step: int | None   # 1-based reasoning step; None for input / output
     offset: int        # position inside its own segment
     text: bool         # causal inside its segment
+    copy: int = 0      # which noisy draw of its block (diffusion samples); 0 elsewhere
 
 
 # --- the expected layouts, position by position -------------------------------------------------
 
-def run(kind, n, step=None, text=False):
-    return [Label(kind, step, o, text) for o in range(n)]
+def run(kind, n, step=None, text=False, copy=0):
+    return [Label(kind, step, o, text, copy) for o in range(n)]
 
 
 def encoding_labels(step_lengths, Q):
@@ -54,10 +55,12 @@ def reconstruction_labels(x_len, Q, K, target_lengths, target_is_text, y_len, y_
     return out + run("output", y_len, None, y_text)
 
 
-def diffusion_labels(x_len, Q, K):
+def diffusion_labels(x_len, Q, K, samples=1):
     out = run("input", x_len, None, True)
     for i in range(1, K + 1):
-        out += run("noisy", Q, i) + run("clean", Q, i)
+        for m in range(samples):
+            out += run("noisy", Q, i, copy=m)
+        out += run("clean", Q, i)
     return out
 
 
@@ -68,7 +71,7 @@ def inside(a: Label, b: Label) -> bool:
 
 def may_read(a: Label, b: Label, pass_: str) -> bool:
     """SPEC §3.2 (and the reconstruction docstring), one rule per line."""
-    same = a.kind == b.kind and a.step == b.step
+    same = a.kind == b.kind and a.step == b.step and a.copy == b.copy
     if same:
         return inside(a, b)
     if pass_ == "encoding":
@@ -218,6 +221,16 @@ def test_prefix_mask(args):
 def test_diffusion_mask(x_len, Q, K):
     mask, segs = M.diffusion_mask(x_len, Q, K)
     check_common(mask, segs, diffusion_labels(x_len, Q, K), "diffusion", Q)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lengths, queries, blocks, st.integers(2, 4))
+def test_diffusion_mask_with_samples(x_len, Q, K, samples):
+    """M noisy draws of a block: each reads what the single noisy block reads (x, the clean
+    blocks before it, itself), no other draw, and sits at the same inference positions."""
+    mask, segs = M.diffusion_mask(x_len, Q, K, samples)
+    check_common(mask, segs, diffusion_labels(x_len, Q, K, samples), "diffusion", Q)
+    assert mask.shape[0] == x_len + K * Q * (samples + 1)
 
 
 @pytest.mark.parametrize("K", [0, 1, 4])
@@ -393,6 +406,7 @@ BAD = [
     (lambda: M.diffusion_mask(2, -1, 1), "n_query"),
     (lambda: M.diffusion_mask(2, 2, -1), "n_blocks"),
     (lambda: M.diffusion_mask(2, 2, 1.5), "n_blocks"),
+    (lambda: M.diffusion_mask(2, 2, 1, 0), "samples"),
 ]
 
 

@@ -67,6 +67,8 @@ def test_defaults_follow_the_paper():
     (dict(feature_dims={"audio": 4}), "unknown continuous modality 'audio'"),
     (dict(latent_target="frozen"), "needs encoding='separate'"),
     (dict(predicted_chain=1.5), "predicted_chain must be in"),
+    (dict(diffusion_samples=0), "diffusion_samples must be a positive integer"),
+    (dict(diffusion_samples=2, generator="l2"), "diffusion_samples=2 needs the flow generator"),
 ])
 def test_config_validation(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -132,6 +134,21 @@ def test_latent_noise_perturbs_only_what_the_continuation_pass_reads_in_training
     torch.manual_seed(7)
     b = noisy.loss(data)
     torch.testing.assert_close(a.total, b.total, rtol=0, atol=0)                # never outside training
+
+
+def test_diffusion_samples_average_more_draws_and_estimate_from_the_first():
+    """With M draws the diffusion loss averages M per-block losses (the loop reference checks
+    each draw's visibility); the clean estimates are one per block, from draw 0."""
+    data = batch((2, 3, 1, 2))
+    model = model_for(diffusion_samples=3, flow_prediction="clean")
+    z, xs = model.encode(data), model._x_embeds(data)
+    torch.manual_seed(3)
+    loss, z_hat = model._diffusion(data, z, xs, estimates=True)
+    assert [h.shape for h in z_hat] == [b.shape for b in z]
+    torch.manual_seed(3)
+    nb = model.generator.training_inputs(torch.cat(z), 3)
+    assert nb.z_in.shape[0] == 3 * sum(b.shape[0] for b in z)
+    assert loss.ndim == 0 and float(loss) > 0
 
 
 @pytest.mark.parametrize("gen,pred", [("flow", "velocity"), ("flow", "clean"), ("l2", "velocity")])

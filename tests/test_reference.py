@@ -54,6 +54,9 @@ def both(model, examples, seed=7):
           action_prediction="clean"), "action"),
     (dict(encoding="separate"), "text"),
     (dict(reasoning=False), "text"),                       # direct: x and y only
+    (dict(diffusion_samples=3), "text"),                   # 3 noisy draws of every block
+    (dict(output="action", mot=True, action_horizon=3, flow_prediction="clean",
+          diffusion_samples=2), "action"),
 ])
 def test_loop_reference_equals_packed_loss(kw, output):
     model = model_for(**kw)

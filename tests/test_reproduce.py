@@ -118,3 +118,26 @@ def test_tabletop_rows_report_success_over_rollouts(tmp_path):
         {("direct", "intact")} | {("unildr", iv) for iv in INTERVENTIONS})
     assert all(r["metric"] == "success" and r["n"] == 2 and 0 <= r["value"] <= 1 for r in res["rows"])
     assert (tmp_path / "figures" / "RESULTS.md").read_text().count("tabletop") >= 1
+
+
+def test_regression_generators_keep_one_diffusion_draw_of_a_flow_preset():
+    """A preset's diffusion_samples is for flow; l2 / cosine draw no noise and keep one copy,
+    every other field of the preset is shared."""
+    from unildr_lab.runs import model_config
+    from unildr_lab.tasks import get_task
+
+    class Preset:
+        def __init__(self, task):
+            self.task = task
+            self.name = task.name
+            self.vocab, self.feature_dims = task.vocab, task.feature_dims
+
+        def model_preset(self):
+            return {**self.task.model_preset(), "diffusion_samples": 4}
+
+    task = Preset(get_task("pointer-chase"))
+    assert model_config(task, "unildr").diffusion_samples == 4
+    for variant in ("l2", "cosine"):
+        cfg = model_config(task, variant)
+        assert (cfg.generator, cfg.diffusion_samples) == (variant, 1)
+        assert cfg.hidden_size == model_config(task, "unildr").hidden_size

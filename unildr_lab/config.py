@@ -54,6 +54,8 @@ class UniLaDiRConfig:
     latent_target: str = "cont"
     generator: str = "flow"
     flow_prediction: str = "velocity"   # thought-block flow head: the velocity or the clean block
+    diffusion_samples: int = 1        # training only: noisy draws of every block per diffusion pass
+                                      # (flow only; masks.diffusion_mask(samples=); 1 = SPEC §3.2)
     action_prediction: str = "velocity"  # action flow head: the velocity or the clean chunk (generators.py)
     schedule: str = "joint"
     mot: bool = False                 # mixture of transformers: reasoning + action expert
@@ -83,13 +85,17 @@ class UniLaDiRConfig:
         one_of("ode_method", ODE_METHODS)
         for name in ("hidden_size", "num_layers", "num_heads", "max_positions", "vocab_size",
                      "action_dim", "action_horizon", "max_answer_tokens", "max_target_tokens",
-                     "n_query", "d_latent", "max_blocks", "ode_steps", "action_steps"):
+                     "n_query", "d_latent", "max_blocks", "ode_steps", "action_steps",
+                     "diffusion_samples"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"UniLaDiRConfig.{name} must be a positive integer, got {v!r}")
         for name in ("lambda_y", "lambda_diff", "lambda_stop", "latent_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"UniLaDiRConfig.{name} must be >= 0")
+        if self.diffusion_samples > 1 and self.generator != "flow":
+            raise ValueError(f"UniLaDiRConfig.diffusion_samples={self.diffusion_samples} needs the flow "
+                             f"generator: {self.generator} draws no noise, every copy would be the same")
         if not 0 <= self.predicted_chain <= 1:
             raise ValueError(f"UniLaDiRConfig.predicted_chain must be in [0, 1], got {self.predicted_chain}")
         for m, width in self.feature_dims.items():

@@ -107,19 +107,22 @@ class ExampleNoise:
             raise AttributeError(name)
         return getattr(self.inner, name)
 
-    def training_inputs(self, z_star: torch.Tensor) -> NoisyBlocks:
+    def training_inputs(self, z_star: torch.Tensor, samples: int = 1) -> NoisyBlocks:
         if self.inner.name != "flow" or self.seeds is None:
-            return self.inner.training_inputs(z_star)
+            return self.inner.training_inputs(z_star, samples)
         z = z_star.detach()                                                        # sg(z*)  (N, Q, d)
         if len(self.seeds) != z.shape[0]:
             raise ValueError(f"{len(self.seeds)} noise seeds for {z.shape[0]} thought blocks")
-        eps, t = [], []
-        for s in self.seeds:
+        eps = [[] for _ in range(samples)]
+        t = [[] for _ in range(samples)]
+        for s in self.seeds:                # block n's M draws come from its own seed, in turn
             g = torch.Generator().manual_seed(s)
-            eps.append(torch.randn(z.shape[1:], generator=g))
-            t.append(torch.rand((), generator=g))
-        eps = torch.stack(eps).to(z)                                               # (N, Q, d)
-        t = torch.stack(t).to(z)                                                   # (N,)
+            for m in range(samples):
+                eps[m].append(torch.randn(z.shape[1:], generator=g))
+                t[m].append(torch.rand((), generator=g))
+        eps = torch.stack([e for copy in eps for e in copy]).to(z)                 # (M * N, Q, d)
+        t = torch.stack([u for copy in t for u in copy]).to(z)                     # (M * N,)
+        z = z.repeat(samples, *([1] * (z.dim() - 1)))                             # copy-major
         return NoisyBlocks(flow.interpolate(eps, z, t), t, flow.velocity_target(eps, z))
 
 

@@ -77,8 +77,12 @@ class FlowGenerator:
     def trajectory_length(self, steps: int) -> int:
         return steps + 1
 
-    def training_inputs(self, z_star: Tensor) -> NoisyBlocks:
+    def training_inputs(self, z_star: Tensor, samples: int = 1) -> NoisyBlocks:
+        """Noisy blocks of ``z_star`` (N, Q, d); ``samples = M``: M independent draws of every
+        block, copy-major (row m * N + n is draw m of block n), (M * N, Q, d)."""
         z_star = z_star.detach()                                          # sg(z*)
+        if samples > 1:
+            z_star = z_star.repeat(samples, *([1] * (z_star.dim() - 1)))
         eps = torch.randn_like(z_star)                                    # eps_i ~ N(0, I)
         t = torch.rand(z_star.shape[0], device=z_star.device, dtype=z_star.dtype)  # t_i ~ U[0,1]
         return NoisyBlocks(flow.interpolate(eps, z_star, t), t, flow.velocity_target(eps, z_star))
@@ -115,7 +119,10 @@ class RegressionGenerator:
     def trajectory_length(self, steps: int) -> int:
         return 2          # the fixed input, then the one-shot prediction
 
-    def training_inputs(self, z_star: Tensor) -> NoisyBlocks:
+    def training_inputs(self, z_star: Tensor, samples: int = 1) -> NoisyBlocks:
+        if samples != 1:   # nothing is drawn: every copy would be the same
+            raise ValueError(f"the {self.name} generator draws no noise: diffusion samples must be 1, "
+                             f"got {samples}")
         z_star = z_star.detach()
         N = z_star.shape[0]
         return NoisyBlocks(torch.zeros_like(z_star), z_star.new_zeros(N), z_star)

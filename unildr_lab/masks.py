@@ -217,22 +217,31 @@ def prefix_mask(x_len: int, n_query: int, n_blocks: int, y_len: int,
 
 
 @lru_cache(maxsize=4096)
-def _diffusion(x_len, n_query, n_blocks):
+def _diffusion(x_len, n_query, n_blocks, samples):
     lay = _Layout()
     x = lay.add("input", x_len, text=True)
     clean: list[int] = []
     for i in range(1, n_blocks + 1):
-        lay.add("noisy", n_query, reads=(x, *clean), step=i)
+        for _ in range(samples):
+            lay.add("noisy", n_query, reads=(x, *clean), step=i)
         clean.append(lay.add("clean", n_query, reads=(x, *clean), step=i))
     return lay.build()
 
 
-def diffusion_mask(x_len: int, n_query: int, n_blocks: int) -> tuple[Tensor, list[Segment]]:
-    """Mask of the diffusion pass ``[x; z_1^t; z_1*; ...; z_K^t; z_K*]``."""
+def diffusion_mask(x_len: int, n_query: int, n_blocks: int,
+                   samples: int = 1) -> tuple[Tensor, list[Segment]]:
+    """Mask of the diffusion pass ``[x; z_1^t; z_1*; ...; z_K^t; z_K*]``.
+
+    ``samples = M > 1`` puts M noisy copies of every block before its clean one,
+    ``[x; z_1^t1; ..; z_1^tM; z_1*; ...]``: each copy reads exactly what the single noisy block
+    reads (x, the clean blocks before it, itself) and no other copy, so each is one more
+    independent draw of the flow loss for the price of Q tokens (``UniLaDiRConfig.diffusion_samples``).
+    """
     _positive("x_len", x_len)
     _positive("n_query", n_query)
     _non_negative("n_blocks", n_blocks)
-    mask, segs = _diffusion(x_len, n_query, n_blocks)
+    _positive("samples", samples)
+    mask, segs = _diffusion(x_len, n_query, n_blocks, samples)
     return mask.clone(), list(segs)
 
 

@@ -284,30 +284,38 @@ class UniLaDiR(nn.Module):
         if sum(Ks) == 0:
             zero = self.embed.latent_in.weight.new_zeros(())
             return (zero, [z.detach() for z in z_star]) if estimates else zero
+        M = cfg.diffusion_samples
         z_all = torch.cat([z for z in z_star if z.shape[0]])                 # (N, Q, d)
-        nb = self.generator.training_inputs(z_all)                           # sg(z*) inside
-        noisy = self.embed.block(nb.z_in, "noisy", nb.t)                     # (N, Q, D)
+        N = z_all.shape[0]
+        nb = self.generator.training_inputs(z_all, M)                        # sg(z*) inside
+        noisy = self.embed.block(nb.z_in, "noisy", nb.t)                     # (M * N, Q, D)
         clean = self.embed.block(z_all.detach(), "clean")                    # (N, Q, D)
-        layouts = [diffusion_mask(x.shape[0], cfg.n_query, K) for x, K in zip(xs, Ks, strict=True)]
+        layouts = [diffusion_mask(x.shape[0], cfg.n_query, K, M) for x, K in zip(xs, Ks, strict=True)]
         canvas = Canvas(layouts, cfg.hidden_size, self.embed.latent_in.weight)
         spans: dict[str, list] = {"input": [], "noisy": [], "clean": []}
-        src: dict[str, list[int]] = {"noisy": [], "clean": []}     # index into the (N, ...) blocks
+        src: dict[str, list[int]] = {"noisy": [], "clean": []}     # rows of the noisy / clean blocks
         n0 = 0
         for b, (_, segs) in enumerate(layouts):
+            copy = 0                                               # draw m of a block: row m * N + n
             for seg in segs:
                 spans[seg.kind].append((b, seg.start, seg.length))
-                if seg.kind != "input":
-                    src[seg.kind].append(n0 + seg.step - 1)
+                if seg.kind == "noisy":
+                    src["noisy"].append(copy * N + n0 + seg.step - 1)
+                    copy += 1
+                elif seg.kind == "clean":
+                    src["clean"].append(n0 + seg.step - 1)
+                    copy = 0
             n0 += Ks[b]
         canvas.put_spans(spans["input"], torch.cat(xs))
         for kind, blocks in (("noisy", noisy), ("clean", clean)):
             canvas.put_spans(spans[kind], blocks[torch.tensor(src[kind])].reshape(-1, cfg.hidden_size))
         h = self._run(canvas.build())
-        pred = self.heads.velocity(h[canvas.rows(spans["noisy"], h.device).view(-1, cfg.n_query)])
+        by_row = [spans["noisy"][j] for j in sorted(range(M * N), key=src["noisy"].__getitem__)]
+        pred = self.heads.velocity(h[canvas.rows(by_row, h.device).view(-1, cfg.n_query)])  # as nb
         loss = self.generator.loss(pred, nb)
         if not estimates:
             return loss
-        z_hat = self.generator.estimate(pred.detach(), nb).to(z_all.dtype)        # (N, Q, d)
+        z_hat = self.generator.estimate(pred.detach(), nb)[:N].to(z_all.dtype)    # draw 0: (N, Q, d)
         return loss, list(z_hat.split(Ks))
 
     # --- the joint objective -------------------------------------------------------------

@@ -172,20 +172,22 @@ def _diffusion(model: UniLaDiR, z_star, xs) -> Tensor:
     if sum(Ks) == 0:
         return emb.latent_in.weight.new_zeros(())
     z_all = torch.cat([z for z in z_star if z.shape[0]])                        # (N, Q, d)
-    nb = model.generator.training_inputs(z_all)                                 # same draws as model.loss
-    noisy = emb.block(nb.z_in, "noisy", nb.t)                                   # (N, Q, D)
+    N, M = z_all.shape[0], cfg.diffusion_samples
+    nb = model.generator.training_inputs(z_all, M)                              # same draws as model.loss
+    noisy = emb.block(nb.z_in, "noisy", nb.t)                                   # (M * N, Q, D), copy-major
     clean = emb.block(z_all.detach(), "clean")                                  # (N, Q, D)
     first = [sum(Ks[:b]) for b in range(len(Ks))]                               # row of each z_1 in z_all
-    pred: list[Tensor | None] = [None] * z_all.shape[0]
-    # noisy block i reads x, the clean blocks < i and itself
-    for i in range(1, max(Ks) + 1):
-        members = [b for b, K in enumerate(Ks) if K >= i]
-        seqs = [torch.cat((_prefix(xs[b], clean[first[b]: first[b] + Ks[b]], i - 1),
-                           noisy[first[b] + i - 1])) for b in members]
-        masks = [prefix_mask(xs[b].shape[0], Q, i - 1, Q, False)[0] for b in members]
-        for b, h in zip(members, _run(model, seqs, masks, _zeros(seqs)), strict=True):
-            pred[first[b] + i - 1] = h[-Q:]                                       # (Q, D)
-    v_hat = model.heads.velocity(torch.stack(pred))                             # (N, Q, d)
+    pred: list[Tensor | None] = [None] * (M * N)
+    # every draw m of noisy block i reads x, the clean blocks < i and itself, one sequence each
+    for m in range(M):
+        for i in range(1, max(Ks) + 1):
+            members = [b for b, K in enumerate(Ks) if K >= i]
+            seqs = [torch.cat((_prefix(xs[b], clean[first[b]: first[b] + Ks[b]], i - 1),
+                               noisy[m * N + first[b] + i - 1])) for b in members]
+            masks = [prefix_mask(xs[b].shape[0], Q, i - 1, Q, False)[0] for b in members]
+            for b, h in zip(members, _run(model, seqs, masks, _zeros(seqs)), strict=True):
+                pred[m * N + first[b] + i - 1] = h[-Q:]                           # (Q, D)
+    v_hat = model.heads.velocity(torch.stack(pred))                             # (M * N, Q, d)
     return model.generator.loss(v_hat, nb)
 
 

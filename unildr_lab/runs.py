@@ -21,11 +21,17 @@ from .variants import get_variant
 
 def model_config(task, variant: str, backbone: str = "tiny", **overrides) -> UniLaDiRConfig:
     """The config of ``variant`` on ``task``: the task's preset (shared by all its variants),
-    its vocabulary and feature widths, then the variant's fields, then ``overrides``."""
+    its vocabulary and feature widths, then the variant's fields, then ``overrides``.
+
+    A preset's ``diffusion_samples`` (noisy draws per block) is for the flow generator; the
+    ``l2`` / ``cosine`` variants draw no noise, so M copies would be M identical losses with the
+    same mean and gradient as one: they keep one (unless ``overrides`` say otherwise)."""
     v = get_variant(variant, task.name)
     base = dict(task.model_preset())
     base.update(vocab_size=len(task.vocab), feature_dims=task.feature_dims, backbone=backbone)
     base.update(v.overrides)
+    if base.get("generator", "flow") != "flow":
+        base["diffusion_samples"] = 1
     base.update(overrides)
     return UniLaDiRConfig(**base)
 
