@@ -28,8 +28,10 @@ COLOURS = {"input": "#9e9e9e", "teacher": "#8d6e63", "query": "#ffb300", "clean"
 
 
 def layout(kind: str, K: int = 3, x_len: int = 4, n_query: int = 2, step_len: int = 3,
-           target_len: int = 2, target_text: bool = True, y_len: int = 2, y_text: bool = True):
-    """The mask and segments of pass ``kind`` (one of PASSES) for a uniform layout."""
+           target_len: int = 2, target_text: bool = True, y_len: int = 2, y_text: bool = True,
+           samples: int = 1):
+    """The mask and segments of pass ``kind`` (one of PASSES) for a uniform layout
+    (``samples``: noisy draws per block of the diffusion pass)."""
     if kind == "encoding":
         return latent_encoding_mask([step_len] * max(K, 1), n_query)
     if kind == "continuation":
@@ -38,7 +40,7 @@ def layout(kind: str, K: int = 3, x_len: int = 4, n_query: int = 2, step_len: in
     if kind == "reconstruction":
         return reconstruction_mask(x_len, n_query, K, [target_len] * K, [target_text] * K, y_len, y_text)
     if kind == "diffusion":
-        return diffusion_mask(x_len, n_query, K)
+        return diffusion_mask(x_len, n_query, K, samples)
     if kind == "inference":
         return prefix_mask(x_len, n_query, K, y_len, y_text)
     raise ValueError(f"kind must be one of {PASSES}, got {kind!r}")
