@@ -16,14 +16,19 @@ reached after following h pointers. ::
 Each step holds what the next one needs (where the pointer goes), so one step of the chain is
 one look-up in the grid; a ``direct`` model must chain all h look-ups inside its layers.
 
-The default design (2 x 2 grid, a colour of its own for every cell, 1-6 hops; hidden 64, 2000
-training steps of 32 at 3e-3) is the one where the claim holds; what we changed and why (measured,
-see the README): every later block needs a look-up into the grid keyed by a *computed* value
-(the previous thought), and such look-ups sit on a long plateau before they are learned. On a
-3 x 3 grid with 6 colours neither the reasoner nor ``direct`` got past it within our budgets;
-on the 2 x 2 grid the reasoner gets past it after about 750-1100 steps *if the learning rate is
-still high then* (with a 1500-step cosine schedule it has decayed too far), hence 2000 steps.
-Batches of 16 halve the cost of a step, but then the three seeds reached 0.94, 0.80 and 0.25.
+The default design (2 x 2 grid, a colour of its own for every cell, 1-6 hops; hidden 64, 1200
+training steps of 32 at 3e-3, 4 noisy draws of every block in the diffusion pass) is the one
+where the claim holds; what we changed and why (measured, see the README): every later block
+needs a look-up into the grid keyed by a *computed* value (the previous thought), and such
+look-ups sit on a long plateau before they are learned. The continuation pass learns its part
+within some 400 steps; what is slow is the *generator* learning to produce the next thought
+from the previous one (the diffusion loss). On a 3 x 3 grid with 6 colours neither the reasoner
+nor ``direct`` got past it within our budgets; on the 2 x 2 grid, with one noisy draw per block,
+the reasoner gets past it after about 750-1100 steps *if the learning rate is still high then*
+(with a 1500-step cosine schedule it has decayed too far), which took 2000 steps. Four noisy
+draws per block (``diffusion_samples=4``: four samples of the flow loss per block for about a
+tenth more per step) get there within 1200. Batches of 16 halve the cost of a step, but then the
+three seeds reached 0.94, 0.80 and 0.25 (and seed 2 0.24 with four draws).
 With repeated colours ``direct`` scored well above chance from colour statistics alone, without
 following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
 are factored (row one-hot, column one-hot) and step images are one pooled token, which keeps
@@ -267,6 +272,8 @@ class PointerChase:
         self.cfg = cfg or PointerChaseConfig()
         self.vocab = Vocab(self.cfg.words)
         self.encoder = FrozenPatchEncoder(self.cfg)
+        self._images: dict[tuple, Tensor] = {}     # (grid, highlight, pooled) -> tokens
+        self._texts: dict[str, Tensor] = {}        # text -> token ids
 
     @property
     def feature_dims(self) -> dict[str, int]:
@@ -281,23 +288,43 @@ class PointerChase:
             if not hasattr(encoder, name):
                 raise TypeError(f"use_image_encoder: the encoder has no {name!r}")
         self.encoder = encoder
+        self._images.clear()
+
+    def _image(self, puzzle: Puzzle, highlight: tuple[int, int] | None, pooled: bool) -> Tensor:
+        """The encoder's tokens of :func:`render` ``(puzzle, highlight)``: (G*G, F), or (1, F) if
+        ``pooled``. The image is a pure function of the grid and the highlight, so the tokens are
+        memoised by those (neither drawn nor encoded again); a copy is returned."""
+        key = (puzzle.colours.tobytes(), puzzle.pointers.tobytes(), highlight, pooled)
+        out = self._images.get(key)
+        if out is None:
+            image = render(self.cfg, puzzle, highlight)
+            out = self.encoder.pooled(image) if pooled else self.encoder(image)
+            if len(self._images) >= MEMO_LIMIT:
+                self._images.clear()
+            self._images[key] = out
+        return out.clone()
+
+    def _text(self, text: str) -> Tensor:
+        if text not in self._texts:
+            self._texts[text] = self.vocab.encode(text)
+        return self._texts[text].clone()
 
     def example(self, puzzle: Puzzle) -> Example:
-        cfg, v = self.cfg, self.vocab
+        cfg = self.cfg
         r0, c0 = puzzle.start
-        x = [Piece("image", self.encoder(render(cfg, puzzle))),
-             Piece("text", v.encode(f"start {cell_word(r0, c0)} hops {puzzle.hops}"))]
+        x = [Piece("image", self._image(puzzle, None, pooled=False)),
+             Piece("text", self._text(f"start {cell_word(r0, c0)} hops {puzzle.hops}"))]
         steps = []
         for i, (r, c) in enumerate(puzzle.cells()):
             if i % 2 == 0:    # "at r1c2 red to r0c1": where we are, its colour, where it points
                 tr, tc = (int(u) for u in puzzle.pointers[r, c])
                 colour = cfg.colours[puzzle.colours[r, c]]
-                steps.append(Step("text", v.encode(f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}")))
+                steps.append(Step("text", self._text(f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}")))
             else:             # the same, as the grid with that cell highlighted
-                steps.append(Step("image", self.encoder.pooled(render(cfg, puzzle, highlight=(r, c)))))
+                steps.append(Step("image", self._image(puzzle, (r, c), pooled=True)))
         r, c = puzzle.path()[-1]
         answer = cfg.colours[puzzle.colours[r, c]]
-        return Example(x, steps, Piece("text", v.encode(answer)),
+        return Example(x, steps, Piece("text", self._text(answer)),
                        meta={"hops": puzzle.hops, "answer": answer, "start": puzzle.start,
                              "puzzle": puzzle})
 
@@ -325,11 +352,12 @@ class PointerChase:
     def model_preset(self) -> dict:
         """UniLaDiRConfig fields of this toy, shared by every variant."""
         return dict(output="text", hidden_size=64, num_layers=4, num_heads=4, d_latent=8,
-                    n_query=1, max_blocks=8, max_answer_tokens=4, max_target_tokens=32)
+                    n_query=1, max_blocks=8, max_answer_tokens=4, max_target_tokens=32,
+                    diffusion_samples=4)
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant."""
-        return dict(steps=2000, batch_size=32, lr=3e-3)
+        return dict(steps=1200, batch_size=32, lr=3e-3)
 
     def evaluate(self, model, **kw) -> dict:
         from ..evaluate import evaluate_answers
