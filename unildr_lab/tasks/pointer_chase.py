@@ -319,7 +319,8 @@ class PointerChase:
             if i % 2 == 0:    # "at r1c2 red to r0c1": where we are, its colour, where it points
                 tr, tc = (int(u) for u in puzzle.pointers[r, c])
                 colour = cfg.colours[puzzle.colours[r, c]]
-                steps.append(Step("text", self._text(f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}")))
+                text = f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}"
+                steps.append(Step("text", self._text(text)))
             else:             # the same, as the grid with that cell highlighted
                 steps.append(Step("image", self._image(puzzle, (r, c), pooled=True)))
         r, c = puzzle.path()[-1]
