@@ -48,6 +48,10 @@ Design notes (why the task looks as it does; the README's tabletop section has t
   prints these errors for any checkpoint.
 - ``ode_steps=3`` for the thought blocks (the action head keeps 10), so that one reasoning
   update every four decisions does not cost control rate.
+- ``diffusion_samples=4``: four noisy draws of every thought block per diffusion pass (each
+  reads what the one noisy block reads; :func:`unildr_lab.masks.diffusion_mask`). The flow
+  generator's samples were what failed in closed loop; with four draws per block the seed-0
+  policy succeeded in 0.19 of evaluation seed 10000's rollouts instead of 0.08 (README).
 - 4000 training steps: both policies were still far from the expert at 1000-2000 steps.
 """
 
@@ -411,18 +415,19 @@ class Tabletop:
     # --- presets -------------------------------------------------------------------------
     def model_preset(self) -> dict:
         """UniLaDiRConfig fields of this toy, shared by every variant (the MoT action expert;
-        ``ode_steps=3``: see the design notes)."""
+        ``ode_steps=3``, ``diffusion_samples=4``: see the design notes; ``l2`` / ``cosine`` keep
+        one draw, :func:`unildr_lab.runs.model_config`)."""
         return dict(output="action", mot=True, action_dim=ACTION_DIM,
                     action_horizon=self.cfg.action_horizon, hidden_size=96, num_layers=3,
                     num_heads=4, d_latent=32, n_query=4, max_blocks=4, max_answer_tokens=1,
                     max_target_tokens=max(16, self.cloud_encoder.n_tokens,
                                           self.image_encoder.n_tokens),
-                    ode_steps=3, action_steps=10, flow_prediction="clean")
+                    ode_steps=3, action_steps=10, flow_prediction="clean", diffusion_samples=4)
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant (1 CPU thread, two runs at a
-        time: 7 min for ``direct``, 23.5 min for ``unildr``, whose three packed passes cost ~3.3x
-        per step)."""
+        time: 7 min for ``direct``, about 25 min for ``unildr``, whose three packed passes cost
+        ~3.3x per step; the shipped one took 37 min beside one or two other jobs)."""
         return dict(steps=4000, batch_size=32, lr=2e-3)
 
     # --- evaluation ----------------------------------------------------------------------
