@@ -90,3 +90,15 @@ def test_tabletop_table_measures_every_condition(tiny_tabletop_runs, tmp_path, c
     assert {(r["model"], r["intervention"]) for r in res["rows"]} == {
         ("direct", "intact"), *(("unildr", iv) for iv in table.INTERVENTIONS)}
     assert all(r["n_rollouts"] == 4 and 0 <= r["success"] <= 1 for r in res["rows"])
+
+
+def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
+    step_time = load_script("step_time")
+    step_time.main(["--task", "pointer-chase", "--steps", "2", "m.hidden_size=16", "m.num_layers=1"])
+    out = capsys.readouterr().out
+    ms, tokens = re.search(r"(\d+) ms/step, tokens per pass \[(.*)\]", out).groups()
+    assert int(ms) > 0 and len(tokens.split(",")) == 3          # encoding, continuation, diffusion
+    step_time.main(["--task", "pointer-chase", "--variant", "direct", "--steps", "1", "m.hidden_size=16"])
+    assert len(re.search(r"tokens per pass \[(.*)\]", capsys.readouterr().out).group(1).split(",")) == 1
+    with pytest.raises(SystemExit, match="expected m.FIELD=V"):
+        step_time.main(["t.grid=3"])

@@ -1,0 +1,78 @@
+"""Milliseconds per training step of a task preset, with fields changed: where the time of a run goes.
+
+    python experiments/step_time.py --task tabletop m.n_query=2 m.diffusion_samples=1
+
+``m.FIELD=V`` sets a field of the model preset (values read as JSON where they parse). Times
+``--steps`` optimizer steps on pre-made batches (batch making excluded) after a warm-up of 5, and
+prints the packed tokens of each pass for one batch, so a cheaper preset can be sized before it
+is trained. One process, the current thread count (set ``OMP_NUM_THREADS``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from unildr_lab import packing, runs
+from unildr_lab.model import UniLaDiR
+from unildr_lab.tasks import get_task
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="tabletop")
+    ap.add_argument("--variant", default="unildr")
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("fields", nargs="*", help="m.FIELD=V")
+    args = ap.parse_args(argv)
+    over = {}
+    for item in args.fields:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.startswith("m."):
+            raise SystemExit(f"expected m.FIELD=V, got {item!r}")
+        try:
+            over[key[2:]] = json.loads(raw)
+        except json.JSONDecodeError:
+            over[key[2:]] = raw
+    task = get_task(args.task)
+    cfg = runs.model_config(task, args.variant, **over)
+    if hasattr(task, "for_config"):
+        task = task.for_config(cfg)
+    torch.manual_seed(0)
+    model = UniLaDiR(cfg)
+    opt = torch.optim.AdamW(model.parameters(), 1e-3)
+    batch_size = task.train_preset()["batch_size"]
+    batches = [task.batch(i, batch_size, 0) for i in range(args.steps + 5)]
+
+    tokens: list[int] = []
+    build = packing.Canvas.build
+
+    def counting(self, *a, **k):
+        tokens.append(sum(m.shape[0] for m in self.masks))
+        return build(self, *a, **k)
+
+    packing.Canvas.build = counting
+    model.loss(batches[0])
+    packing.Canvas.build = build
+
+    def step(b):
+        loss = model.loss(b)
+        opt.zero_grad()
+        loss.total.backward()
+        opt.step()
+
+    for b in batches[:5]:
+        step(b)
+    t0 = time.perf_counter()
+    for b in batches[5:]:
+        step(b)
+    ms = (time.perf_counter() - t0) / args.steps * 1e3
+    print(f"{args.task} {args.variant} {over or 'preset'}: {ms:.0f} ms/step, "
+          f"tokens per pass {tokens} (batch {batch_size})")
+
+
+if __name__ == "__main__":
+    main()
