@@ -2,7 +2,8 @@
 
     python experiments/step_time.py --task tabletop m.n_query=2 m.diffusion_samples=1
 
-``m.FIELD=V`` sets a field of the model preset (values read as JSON where they parse). Times
+``t.FIELD=V``, ``m.FIELD=V``, ``r.FIELD=V`` set a field of the task config, the model preset or
+the train preset (only its ``batch_size`` matters here), as for ``curve.py``. Times
 ``--steps`` optimizer steps on pre-made batches (batch making excluded) after a warm-up of 5, and
 prints the packed tokens of each pass for one batch, so a cheaper preset can be sized before it
 is trained. One process, the current thread count (set ``OMP_NUM_THREADS``).
@@ -11,8 +12,9 @@ is trained. One process, the current thread count (set ``OMP_NUM_THREADS``).
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -20,31 +22,26 @@ from unildr_lab import packing, runs
 from unildr_lab.model import UniLaDiR
 from unildr_lab.tasks import get_task
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from curve import parse_fields  # noqa: E402  (the sibling script's t. / m. / r. fields)
+
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="tabletop")
     ap.add_argument("--variant", default="unildr")
     ap.add_argument("--steps", type=int, default=20)
-    ap.add_argument("fields", nargs="*", help="m.FIELD=V")
+    ap.add_argument("fields", nargs="*", help="t.FIELD=V, m.FIELD=V, r.FIELD=V")
     args = ap.parse_args(argv)
-    over = {}
-    for item in args.fields:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.startswith("m."):
-            raise SystemExit(f"expected m.FIELD=V, got {item!r}")
-        try:
-            over[key[2:]] = json.loads(raw)
-        except json.JSONDecodeError:
-            over[key[2:]] = raw
-    task = get_task(args.task)
+    task_kw, over, train_kw = parse_fields(args.fields)
+    task = get_task(args.task, **task_kw)
     cfg = runs.model_config(task, args.variant, **over)
     if hasattr(task, "for_config"):
         task = task.for_config(cfg)
     torch.manual_seed(0)
     model = UniLaDiR(cfg)
     opt = torch.optim.AdamW(model.parameters(), 1e-3)
-    batch_size = task.train_preset()["batch_size"]
+    batch_size = {**task.train_preset(), **train_kw}["batch_size"]
     batches = [task.batch(i, batch_size, 0) for i in range(args.steps + 5)]
 
     tokens: list[int] = []

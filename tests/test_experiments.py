@@ -100,5 +100,7 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
     assert int(ms) > 0 and len(tokens.split(",")) == 3          # encoding, continuation, diffusion
     step_time.main(["--task", "pointer-chase", "--variant", "direct", "--steps", "1", "m.hidden_size=16"])
     assert len(re.search(r"tokens per pass \[(.*)\]", capsys.readouterr().out).group(1).split(",")) == 1
-    with pytest.raises(SystemExit, match="expected m.FIELD=V"):
-        step_time.main(["t.grid=3"])
+    step_time.main(["--task", "pointer-chase", "--steps", "1", "m.hidden_size=16", "r.batch_size=4"])
+    assert "(batch 4)" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V"):
+        step_time.main(["x.grid=3"])

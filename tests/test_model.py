@@ -136,19 +136,21 @@ def test_latent_noise_perturbs_only_what_the_continuation_pass_reads_in_training
     torch.testing.assert_close(a.total, b.total, rtol=0, atol=0)                # never outside training
 
 
-def test_diffusion_samples_average_more_draws_and_estimate_from_the_first():
-    """With M draws the diffusion loss averages M per-block losses (the loop reference checks
-    each draw's visibility); the clean estimates are one per block, from draw 0."""
+def test_diffusion_samples_are_copy_major_draws_with_one_estimate_per_block():
+    """M draws of every block, copy-major (row m * N + n is a draw of block n, each with its own
+    t and eps), and one clean estimate per block. That the loss averages every draw, each seeing
+    what a single noisy block sees, is checked against the loop reference (test_reference.py)."""
     data = batch((2, 3, 1, 2))
     model = model_for(diffusion_samples=3, flow_prediction="clean")
     z, xs = model.encode(data), model._x_embeds(data)
-    torch.manual_seed(3)
     loss, z_hat = model._diffusion(data, z, xs, estimates=True)
-    assert [h.shape for h in z_hat] == [b.shape for b in z]
-    torch.manual_seed(3)
-    nb = model.generator.training_inputs(torch.cat(z), 3)
-    assert nb.z_in.shape[0] == 3 * sum(b.shape[0] for b in z)
-    assert loss.ndim == 0 and float(loss) > 0
+    assert [h.shape for h in z_hat] == [b.shape for b in z] and bool(torch.isfinite(loss))
+    z_all = torch.cat(z).detach()
+    nb = model.generator.training_inputs(z_all, 3)
+    left = (1 - nb.t).reshape(-1, 1, 1)
+    torch.testing.assert_close(nb.z_in + left * nb.target, z_all.repeat(3, 1, 1))   # z* of block n
+    N = z_all.shape[0]
+    assert len(set(nb.t.tolist())) == 3 * N                                        # fresh t per draw
 
 
 @pytest.mark.parametrize("gen,pred", [("flow", "velocity"), ("flow", "clean"), ("l2", "velocity")])

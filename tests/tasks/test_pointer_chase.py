@@ -324,36 +324,6 @@ def test_memoised_encoder_outputs_are_exact_copies(task):
     assert torch.equal(fresh._encode(img), first) and torch.equal(fresh._pool(img), enc.pooled(img))
 
 
-def test_examples_memoised_by_grid_equal_freshly_drawn_and_encoded_ones():
-    """The task memoises step and input tokens by (grid, highlight): every example of a batch
-    holds what rendering and encoding its puzzle gives, a caller's change never reaches the
-    memo, and another image encoder starts it afresh."""
-    task = PointerChase()
-    batches = [task.batch(s, 16, 0) for s in range(3)] + [task.batch(1, 16, 0)]  # batch 1 again: hits
-    for ex in (e for b in batches for e in b):
-        p = ex.meta["puzzle"]
-        fresh = FrozenPatchEncoder(task.cfg)
-        assert torch.equal(ex.inputs[0].data, fresh._encode(render(task.cfg, p)))
-        images = [s for s in ex.steps if s.modality == "image"]
-        for step, (r, c) in zip(images, p.cells()[1::2], strict=True):
-            assert torch.equal(step.features, fresh._pool(render(task.cfg, p, highlight=(r, c))))
-    batches[-1][0].inputs[0].data.add_(1.0)
-    again = task.batch(1, 16, 0)[0]
-    assert torch.equal(again.inputs[0].data, batches[1][0].inputs[0].data)
-
-    class Doubled:
-        width = task.encoder.width
-
-        def __call__(self, image):
-            return 2 * FrozenPatchEncoder(task.cfg)(image)
-
-        def pooled(self, image):
-            return 2 * FrozenPatchEncoder(task.cfg).pooled(image)
-
-    task.use_image_encoder(Doubled())
-    assert torch.equal(task.batch(1, 16, 0)[0].inputs[0].data, 2 * batches[1][0].inputs[0].data)
-
-
 def test_the_encoder_refuses_images_that_are_not_uint8(task):
     img = render(task.cfg, task.sample(1, seed=4)[0].meta["puzzle"])
     with pytest.raises(ValueError, match="image must be uint8 RGB, got dtype float32"):

@@ -272,8 +272,6 @@ class PointerChase:
         self.cfg = cfg or PointerChaseConfig()
         self.vocab = Vocab(self.cfg.words)
         self.encoder = FrozenPatchEncoder(self.cfg)
-        self._images: dict[tuple, Tensor] = {}     # (grid, highlight, pooled) -> tokens
-        self._texts: dict[str, Tensor] = {}        # text -> token ids
 
     @property
     def feature_dims(self) -> dict[str, int]:
@@ -288,44 +286,23 @@ class PointerChase:
             if not hasattr(encoder, name):
                 raise TypeError(f"use_image_encoder: the encoder has no {name!r}")
         self.encoder = encoder
-        self._images.clear()
-
-    def _image(self, puzzle: Puzzle, highlight: tuple[int, int] | None, pooled: bool) -> Tensor:
-        """The encoder's tokens of :func:`render` ``(puzzle, highlight)``: (G*G, F), or (1, F) if
-        ``pooled``. The image is a pure function of the grid and the highlight, so the tokens are
-        memoised by those (neither drawn nor encoded again); a copy is returned."""
-        key = (puzzle.colours.tobytes(), puzzle.pointers.tobytes(), highlight, pooled)
-        out = self._images.get(key)
-        if out is None:
-            image = render(self.cfg, puzzle, highlight)
-            out = self.encoder.pooled(image) if pooled else self.encoder(image)
-            if len(self._images) >= MEMO_LIMIT:
-                self._images.clear()
-            self._images[key] = out
-        return out.clone()
-
-    def _text(self, text: str) -> Tensor:
-        if text not in self._texts:
-            self._texts[text] = self.vocab.encode(text)
-        return self._texts[text].clone()
 
     def example(self, puzzle: Puzzle) -> Example:
-        cfg = self.cfg
+        cfg, v = self.cfg, self.vocab
         r0, c0 = puzzle.start
-        x = [Piece("image", self._image(puzzle, None, pooled=False)),
-             Piece("text", self._text(f"start {cell_word(r0, c0)} hops {puzzle.hops}"))]
+        x = [Piece("image", self.encoder(render(cfg, puzzle))),
+             Piece("text", v.encode(f"start {cell_word(r0, c0)} hops {puzzle.hops}"))]
         steps = []
         for i, (r, c) in enumerate(puzzle.cells()):
             if i % 2 == 0:    # "at r1c2 red to r0c1": where we are, its colour, where it points
                 tr, tc = (int(u) for u in puzzle.pointers[r, c])
                 colour = cfg.colours[puzzle.colours[r, c]]
-                text = f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}"
-                steps.append(Step("text", self._text(text)))
+                steps.append(Step("text", v.encode(f"at {cell_word(r, c)} {colour} to {cell_word(tr, tc)}")))
             else:             # the same, as the grid with that cell highlighted
-                steps.append(Step("image", self._image(puzzle, (r, c), pooled=True)))
+                steps.append(Step("image", self.encoder.pooled(render(cfg, puzzle, highlight=(r, c)))))
         r, c = puzzle.path()[-1]
         answer = cfg.colours[puzzle.colours[r, c]]
-        return Example(x, steps, Piece("text", self._text(answer)),
+        return Example(x, steps, Piece("text", v.encode(answer)),
                        meta={"hops": puzzle.hops, "answer": answer, "start": puzzle.start,
                              "puzzle": puzzle})
 
