@@ -1,5 +1,6 @@
 """The shortcuts of the ``tiny`` backbone are exact: RoPE from a table with a signed sin, one
-additive attention mask for all layers, and the sampler's per-block step inputs and time memo
+additive attention mask for all layers, the expert grouping's permutation gather (its
+backward the inverse gather), and the sampler's per-block step inputs and time memo
 give bit-identical results to computing everything afresh."""
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import torch.nn.functional as F
 
 from unildr_lab import UniLaDiR, UniLaDiRConfig
 from unildr_lab.backbones import BackboneError, TinyConfig, TinyTransformer
-from unildr_lab.backbones.tiny import attention_bias, rope, rope_tables
+from unildr_lab.backbones.tiny import Routing, attention_bias, rope, rope_tables
 from unildr_lab.chain import Example, Piece
 from unildr_lab.sampler import TimeEmbeddings
 
@@ -50,6 +51,28 @@ def test_attention_bias_is_what_sdpa_makes_of_a_boolean_mask(density):
     want = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None])
     assert (bias is None) == bool(mask.all())
     assert torch.equal(F.scaled_dot_product_attention(q, k, v, attn_mask=bias), want)
+
+
+def test_expert_grouping_gradients_are_those_of_plain_indexing():
+    """Routing.group / ungroup back-propagate by the inverse gather; the gradients must be
+    bit-identical to autograd's own backward of ``x[perm]`` (a zero-filled scatter)."""
+    torch.manual_seed(0)
+    ids = torch.randint(0, 2, (3, 7))
+    r = Routing(ids, 2)
+    x = torch.randn(3, 7, 5, requires_grad=True)
+    w = torch.randn(21, 5)
+    grouped = r.group(x)
+    assert torch.equal(grouped, x.reshape(-1, 5)[r.perm])
+    assert torch.equal(r.ungroup(grouped, 3, 7), x)
+    (g,) = torch.autograd.grad((grouped * w).sum(), x)
+    x2 = x.detach().clone().requires_grad_(True)
+    (g_ref,) = torch.autograd.grad((x2.reshape(-1, 5)[r.perm] * w).sum(), x2)
+    assert torch.equal(g, g_ref)
+    y = torch.randn(21, 5, requires_grad=True)
+    (h,) = torch.autograd.grad((r.ungroup(y, 3, 7) * x.detach()).sum(), y)
+    y2 = y.detach().clone().requires_grad_(True)
+    (h_ref,) = torch.autograd.grad((y2[r.inv].view(3, 7, 5) * x.detach()).sum(), y2)
+    assert torch.equal(h, h_ref)
 
 
 def test_negative_positions_are_refused():

@@ -117,6 +117,21 @@ def test_palette_encoder_finds_objects_relative_to_the_gripper():
     assert torch.allclose(tokens, enc(cloud[perm], scene.gripper_pos), atol=1e-5)
 
 
+def test_per_colour_palette_tokens_hold_the_same_numbers_in_half_the_tokens():
+    scene = TabletopEnv().reset(3, "sort")
+    cloud = point_cloud(scene, 512, seed=1)
+    full, merged = PaletteCloudEncoder(), PaletteCloudEncoder(per_colour=True)
+    a, b = full(cloud, scene.gripper_pos), merged(cloud, scene.gripper_pos)   # (16, 21), (8, 32)
+    C = merged.n_tokens
+    assert b.shape == (C, merged.width) == (full.n_tokens // 2, 2 * 12 + C)
+    for c in range(C):
+        assert torch.equal(b[c, :12], a[2 * c, :12]) and torch.equal(b[c, 12:24], a[2 * c + 1, :12])
+        assert torch.equal(b[c, 24:], torch.eye(C)[c])
+    task = Tabletop(**TINY_TASK, cloud_encoder="palette-colour")
+    assert task.feature_dims["pointcloud"] == merged.width
+    assert task.encode(task.observe(scene, 3)).cloud.shape == (C, merged.width)
+
+
 def test_action_normalisation_round_trips(task):
     a = torch.tensor([[0.05, -0.02, 0.0, 0.0, 0.0, -0.3, 1.0], [0.0, 0.0, -0.05, 0.0, 0.0, 0.1, 0.0]])
     n = task.normalise(a)
@@ -162,6 +177,20 @@ def test_for_config_picks_the_observation_time_of_the_policy(task):
     assert task.for_config(model_config(task, "unildr")) is task
     direct = task.for_config(model_config(task, "direct"))
     assert direct.cfg.observation == "decision" and direct.cfg.demos_per_family == task.cfg.demos_per_family
+
+
+def test_tasks_with_the_same_data_share_demos_and_encoded_frames(task):
+    """The per-process memo: for_config's copy (x at the decision time) renders and encodes no
+    frame twice; other data (a different demo seed) gets its own demos."""
+    direct = task.for_config(model_config(task, "direct"))
+    assert direct.demos is task.demos
+    task.batch(0, 4, seed=0)
+    assert direct._encoded is task._encoded and len(task._encoded) > 0
+    ex = direct.batch(0, 4, seed=0)[0]
+    d, t = next((i, ex.meta["tau"]) for i, dm in enumerate(task.demos) if dm.seed == ex.meta["seed"])
+    assert torch.equal(ex.inputs[2].data, task._demo_encoded(d, t).cloud)   # decision time x
+    other = Tabletop(**{**TINY_TASK, "demo_seed": 3})
+    assert other.demos is not task.demos and other.demos[0].seed != task.demos[0].seed
 
 
 def test_batches_are_pure_functions_of_seed_and_step(task):

@@ -93,9 +93,25 @@ class Expert(nn.Module):
         self.down = nn.Linear(M, D, bias=False)
 
     def mlp(self, x: Tensor) -> Tensor:
-        gu = self.gate_up(self.norm2(x))                                     # (B, L, 2M)
-        M = gu.shape[-1] // 2                                                # two slices: cheaper than chunk
-        return self.down(F.silu(gu[..., :M]) * gu[..., M:])
+        gate, up = self.gate_up(self.norm2(x)).chunk(2, dim=-1)              # each (B, L, M)
+        return self.down(F.silu(gate) * up)
+
+
+class _Permute(torch.autograd.Function):
+    """``x[perm]`` for a permutation ``perm`` of the rows of x (N, C), with ``inv = argsort(perm)``.
+    Its gradient is the inverse gather ``grad[inv]``: the same values as autograd's index
+    backward (each row's gradient lands in exactly one row), without that backward's
+    zero-filled (N, C) buffer and accumulating scatter, which cost ~10 % of a MoT step on CPU."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, perm: Tensor, inv: Tensor) -> Tensor:
+        ctx.save_for_backward(inv)
+        return x[perm]
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (inv,) = ctx.saved_tensors
+        return grad[inv], None, None
 
 
 class Routing:
@@ -103,8 +119,9 @@ class Routing:
 
     In grouped order the tokens of expert e are one contiguous run of rows, so each expert's
     weights apply to one ``split`` of the residual stream and the results are concatenated:
-    the backward of split / cat is a cat / split, never the full-size zero-filled gradient of
-    a gather or a scatter. Only attention needs the sequence order: q, k, v are ungrouped
+    the backward of split / cat is a cat / split, and the (un)grouping gather's backward is
+    the inverse gather (:class:`_Permute`), never the full-size zero-filled gradient of a
+    gather or a scatter. Only attention needs the sequence order: q, k, v are ungrouped
     before it and its output grouped after it. expert_ids (B, L) -> perm (N,), inv (N,), sizes.
     """
 
@@ -116,11 +133,11 @@ class Routing:
 
     def group(self, x: Tensor) -> Tensor:
         """(B, L, C) in sequence order -> (N, C) grouped by expert."""
-        return x.reshape(-1, x.shape[-1])[self.perm]
+        return _Permute.apply(x.reshape(-1, x.shape[-1]), self.perm, self.inv)
 
     def ungroup(self, x: Tensor, B: int, L: int) -> Tensor:
         """(N, C) grouped by expert -> (B, L, C) in sequence order."""
-        return x[self.inv].view(B, L, -1)
+        return _Permute.apply(x, self.inv, self.perm).view(B, L, -1)
 
     def apply(self, x: Tensor, fn) -> Tensor:
         """``fn(e, rows)`` on the grouped rows (N, C) of each expert e; (N, C')."""
@@ -145,8 +162,9 @@ class Block(nn.Module):
         else:
             qkv = routing.ungroup(routing.apply(x, lambda e, t: E[e].qkv(E[e].norm1(t))), B, L)
         qkv = qkv.view(B, L, 3, H, D // H).permute(2, 0, 3, 1, 4)            # (3, B, H, L, hd)
-        qk = rope(qkv[:2], *angles)                                          # q and k together
-        q, k, v = qk[0], qk[1], qkv[2]                                       # each (B, H, L, hd)
+        qk, v = qkv.split((2, 1))                                            # (2, B, H, L, hd), (1, ..)
+        q, k = rope(qk, *angles).unbind(0)                                   # q and k together
+        v = v[0]                                                             # each (B, H, L, hd)
         if past is not None:
             k, v = torch.cat((past[0], k), dim=2), torch.cat((past[1], v), dim=2)  # (B,H,Lp+L,hd)
         if bias is not None and bias.dtype != q.dtype:                       # autocast: q is bf16

@@ -127,11 +127,15 @@ class PaletteCloudEncoder:
     ``[present, mass, mean x, mean y, mean z, min z, max z, std x, std y]`` of its points
     (table units; mass = count / 32; zeros when empty) followed by the anchor's fixed identity
     code (one-hot colour, level flag). Every group is always emitted, in a fixed order.
+
+    ``per_colour=True``: one token per colour (C, 2 * 12 + C) holding the same statistics of
+    its flat and its raised group side by side and the one-hot colour: the same numbers in half
+    the tokens (every token is paid for in all three packed passes and the target stream).
     """
 
     FLAT_Z = 0.01
 
-    def __init__(self):
+    def __init__(self, per_colour: bool = False):
         from .observe import GRIPPER_RGB, TABLE_RGB
         from .scene import PALETTE
 
@@ -140,16 +144,17 @@ class PaletteCloudEncoder:
         colour = torch.eye(C).repeat_interleave(2, dim=0)                                 # (2C, C)
         level = torch.tensor([0.0, 1.0]).repeat(C)[:, None]                               # (2C, 1)
         self.identity = torch.cat((colour, level), dim=1)                                 # (2C, C+1)
-        self.width = 12 + C + 1
+        self.per_colour = per_colour
+        self.width = 2 * 12 + C if per_colour else 12 + C + 1
 
     @property
     def n_tokens(self) -> int:
-        return 2 * len(self.refs)
+        return len(self.refs) if self.per_colour else 2 * len(self.refs)
 
     def __call__(self, cloud: np.ndarray, grasp_point: np.ndarray | None = None) -> Tensor:
         if cloud.ndim != 2 or cloud.shape[1] != 6:
             raise ValueError(f"cloud must be (N, 6) = (xyz, rgb), got {cloud.shape}")
-        n_groups = self.n_tokens
+        n_groups = 2 * len(self.refs)
         pts = torch.as_tensor(np.asarray(cloud, dtype=np.float32))                       # (N, 6)
         xyz = pts[:, :3]
         colour = torch.cdist(pts[:, 3:], self.refs).argmin(1)                             # (N,)
@@ -166,7 +171,11 @@ class PaletteCloudEncoder:
         g = torch.zeros(3) if grasp_point is None else torch.as_tensor(np.asarray(grasp_point, np.float32))
         rel = 4 * (mean - g)                                                              # (2C, 3)
         feats = torch.cat((present, count[:, None] / 32, mean, zmin, zmax, std, rel), dim=1)  # (2C, 12)
-        return torch.cat((feats * present, self.identity), dim=1)
+        tokens = torch.cat((feats * present, self.identity), dim=1)                      # (2C, 12+C+1)
+        if not self.per_colour:
+            return tokens
+        C = len(self.refs)          # colour c's flat and raised groups side by side, one identity
+        return torch.cat(((feats * present).reshape(C, 24), self.identity[0::2, :C]), dim=1)  # (C, 24+C)
 
 
 class Standardiser:

@@ -84,7 +84,9 @@ _DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = s
 OBSERVATIONS = ("reasoning", "decision")
 STATS_DEMO_SEED, STATS_DEMOS = 424_242, 3          # the fixed sample the standardisers are fitted on
 _STANDARDISERS: dict[tuple, dict[str, Standardiser]] = {}   # fitted once per encoder config
-CLOUD_ENCODERS = ("palette", "random")
+_TRAINING_DATA: dict[tuple, tuple] = {}     # (demos, pairs, encoded frames) per data config, see demos
+_TRAINING_DATA_KEEP = 2                     # configs kept per process (oldest dropped first)
+CLOUD_ENCODERS = ("palette", "palette-colour", "random")
 
 
 @dataclass
@@ -100,7 +102,8 @@ class TabletopTaskConfig:
     image_size, patch, image_width:   rendered image S x S, patch p, token width F_img.
     cloud_points:      N points of the sensed cloud.
     cloud_encoder:     "palette" (default; :class:`.encoders.PaletteCloudEncoder`, semantic
-                       groups with gripper-relative positions, 16 tokens) or "random"
+                       groups with gripper-relative positions, 16 tokens), "palette-colour"
+                       (the same numbers, one token per colour: 8 tokens) or "random"
                        (:class:`.encoders.FrozenCloudEncoder`: ``cloud_grid`` x ``cloud_grid``
                        cells, token width ``cloud_width``); see DESIGN NOTES below.
     encoder_seed:      seed of the frozen encoders.
@@ -234,8 +237,8 @@ class Tabletop:
         c = self.cfg
         self.vocab = Vocab(WORDS)
         self.image_encoder = FrozenImageEncoder(c.image_size, c.patch, c.image_width, c.encoder_seed)
-        if c.cloud_encoder == "palette":
-            self.cloud_encoder = PaletteCloudEncoder()
+        if c.cloud_encoder in ("palette", "palette-colour"):
+            self.cloud_encoder = PaletteCloudEncoder(per_colour=c.cloud_encoder == "palette-colour")
         else:
             self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
         self.sim_config = TabletopConfig()
@@ -246,9 +249,10 @@ class Tabletop:
         self._encoded: dict[tuple[int, int], Encoded] = {}
         self._instr: dict[str, Tensor] = {}
         self.standardisers: dict[str, Standardiser] | None = None
+        key = (c.families, c.image_size, c.patch, c.image_width, c.cloud_points, c.cloud_grid,
+               c.cloud_encoder, c.cloud_width, c.encoder_seed)
+        self._data_key = (*key, c.standardise, c.demos_per_family, c.demo_seed, c.demo_noise)
         if c.standardise:
-            key = (c.families, c.image_size, c.patch, c.image_width, c.cloud_points, c.cloud_grid,
-                   c.cloud_encoder, c.cloud_width, c.encoder_seed)
             if key not in _STANDARDISERS:
                 _STANDARDISERS[key] = self._fit_standardisers()
             self.standardisers = _STANDARDISERS[key]
@@ -339,20 +343,31 @@ class Tabletop:
     # --- demos and examples --------------------------------------------------------------
     @property
     def demos(self) -> list[Demo]:
-        """The training demos (made once, lazily; deterministic given the config)."""
+        """The training demos (made once, lazily; deterministic given the config).
+
+        The demos and their encoded frames are shared by every task of this process with the
+        same data and encoder fields (``_TRAINING_DATA``): ``for_config``'s copy, and the runs
+        one ``reproduce`` worker trains one after another, render and encode each frame once
+        (about 24k frames at the default size, a good part of a short run's time)."""
         if self._demos is None:
-            c = self.cfg
-            self._demos = [d for f in c.families
-                           for d in make_demos(f, c.demos_per_family, c.demo_seed, self.sim_config,
-                                               c.demo_noise) if d.success]
-            self._pairs = np.array([(i, t) for i, d in enumerate(self._demos) for t in range(d.T)],
-                                   dtype=np.int64)
+            if self._data_key not in _TRAINING_DATA:
+                c = self.cfg
+                demos = [d for f in c.families
+                         for d in make_demos(f, c.demos_per_family, c.demo_seed, self.sim_config,
+                                             c.demo_noise) if d.success]
+                pairs = np.array([(i, t) for i, d in enumerate(demos) for t in range(d.T)],
+                                 dtype=np.int64)
+                while len(_TRAINING_DATA) >= _TRAINING_DATA_KEEP:
+                    _TRAINING_DATA.pop(next(iter(_TRAINING_DATA)))
+                _TRAINING_DATA[self._data_key] = (demos, pairs, {})
+            self._demos, self._pairs, self._encoded = _TRAINING_DATA[self._data_key]
         return self._demos
 
     def _demo_encoded(self, d: int, t: int) -> Encoded:
         key = (d, t)
+        demos = self.demos          # binds the shared frame memo
         if key not in self._encoded:
-            demo = self.demos[d]
+            demo = demos[d]
             self._encoded[key] = self.encode(self.observe(demo.scenes[t], demo.seed))
         return self._encoded[key]
 
