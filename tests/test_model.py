@@ -358,6 +358,25 @@ def test_same_seed_same_generation_other_seed_other_latents():
     assert not torch.allclose(a.latents[0], c.latents[0])
 
 
+def test_latent_temperature_scales_the_starting_noise_of_the_thought_blocks():
+    """T = 0 starts every block's ODE at 0: the chain no longer depends on the noise draws;
+    T = 1 is the default sampler exactly; a negative T is refused."""
+    import dataclasses
+    model = model_for().eval()
+    data = batch((0, 1))
+    ref = model.generate(data, generator=torch.Generator().manual_seed(9), force_blocks=[2, 2])
+    model.cfg = dataclasses.replace(model.cfg, latent_temperature=1.0)
+    same = model.generate(data, generator=torch.Generator().manual_seed(9), force_blocks=[2, 2])
+    assert all(torch.equal(x, y) for x, y in zip(ref.latents, same.latents, strict=True))
+    model.cfg = dataclasses.replace(model.cfg, latent_temperature=0.0)
+    a = model.generate(data, generator=torch.Generator().manual_seed(9), force_blocks=[2, 2])
+    b = model.generate(data, generator=torch.Generator().manual_seed(10), force_blocks=[2, 2])
+    assert all(torch.equal(x, y) for x, y in zip(a.latents, b.latents, strict=True))
+    assert not torch.allclose(a.latents[0], ref.latents[0])
+    with pytest.raises(ValueError, match="latent_temperature"):
+        dataclasses.replace(model.cfg, latent_temperature=-0.5)
+
+
 def test_a_batch_generates_as_if_alone():
     """Examples that stop early keep running masked out: the l2 generator is deterministic, so
     every example's chain and answer in a batch equal its own, alone."""

@@ -79,6 +79,27 @@ def test_finished_runs_are_not_redone(done, monkeypatch):
     monkeypatch.setattr(runs, "train", boom)
     again = reproduce(PLAN, root / "runs", root / "figures2", progress=False)
     assert [r["value"] for r in again["rows"]] == [r["value"] for r in res["rows"]]
+    assert res["meta"]["runs_trained"] == res["meta"]["runs_total"] == 4
+    assert again["meta"]["runs_trained"] == 0 and again["meta"]["runs_total"] == 4
+    md = (root / "figures2" / "RESULTS.md").read_text()
+    assert "this invocation trained 0 of 4 runs" in md
+    assert "this invocation trained" not in (root / "figures" / "RESULTS.md").read_text()
+
+
+def test_report_rewrites_results_md_from_results_json(done, tmp_path):
+    root, _ = done
+    import shutil
+    shutil.copy(root / "figures" / "results.json", tmp_path / "results.json")
+    stored = json.loads((tmp_path / "results.json").read_text())
+    for r in stored["rows"]:
+        if r["variant"] == "direct":
+            r["value"] = 0.321
+    (tmp_path / "results.json").write_text(json.dumps(stored))
+    assert cli.main(["reproduce", "--report", "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "RESULTS.md").read_text()
+    assert "0.321 ± 0.000" in md and stored["meta"]["commit"] in md
+    assert (tmp_path / "baseline.png").stat().st_size > 0
+    assert cli.main(["reproduce", "--report", "--out", str(tmp_path / "nothing")]) == 2
 
 
 def test_aliases_share_one_run():
@@ -97,7 +118,7 @@ def test_every_variant_is_in_an_analysis_and_plans_cover_both_toys():
 
 def test_verdict():
     a, b = {"mean": 0.8, "std": 0.05}, {"mean": 0.6, "std": 0.05}
-    assert verdict(a, b).startswith("agrees")
+    assert verdict(a, b).startswith("agrees") and "+33.3% relative" in verdict(a, b)
     assert verdict(b, a).startswith("does not agree")
     assert verdict({"mean": 0.62, "std": 0.05}, b).startswith("same direction")
     assert verdict(None, b) == "—"

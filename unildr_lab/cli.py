@@ -79,8 +79,17 @@ def _cmd_variants(args) -> int:
 def _cmd_reproduce(args) -> int:
     from dataclasses import replace
 
-    from .reproduce import FULL, QUICK, reproduce
+    from .reproduce import FULL, QUICK, report, reproduce
 
+    if args.report:
+        try:
+            stored = report(Path(args.out))
+        except FileNotFoundError as err:
+            print(f"reproduce --report: {err}", file=sys.stderr)
+            return 2
+        print(f"reproduce --report: {len(stored['rows'])} rows of {args.out}/results.json -> "
+              f"{args.out}/RESULTS.md and the figures")
+        return 0
     plan = QUICK if args.quick else FULL
     if args.tasks:
         plan = replace(plan, tasks=tuple(args.tasks))
@@ -164,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--runs", default="runs/reproduce", help="folder of the run checkpoints (resumable)")
     r.add_argument("--out", default="figures", help="folder of results.* , RESULTS.md and the figures")
     r.add_argument("--quiet", action="store_true")
+    r.add_argument("--report", action="store_true",
+                   help="only rewrite RESULTS.md and the figures from --out/results.json")
     r.set_defaults(func=_cmd_reproduce)
 
     v = sub.add_parser("variants", help="list the named variants (ablation presets)")

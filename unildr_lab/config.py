@@ -66,6 +66,7 @@ class UniLaDiRConfig:
     # inference (paper: one trajectory per block, no CFG)
     ode_steps: int = 10
     ode_method: str = "euler"
+    latent_temperature: float = 1.0   # inference only: the thought blocks' ODE starts from T * noise
     action_steps: int = 10
 
     def __post_init__(self):
@@ -90,7 +91,7 @@ class UniLaDiRConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"UniLaDiRConfig.{name} must be a positive integer, got {v!r}")
-        for name in ("lambda_y", "lambda_diff", "lambda_stop", "latent_noise"):
+        for name in ("lambda_y", "lambda_diff", "lambda_stop", "latent_noise", "latent_temperature"):
             if getattr(self, name) < 0:
                 raise ValueError(f"UniLaDiRConfig.{name} must be >= 0")
         if self.diffusion_samples > 1 and self.generator != "flow":

@@ -55,6 +55,7 @@ ANALYSES: dict[str, dict] = {
 PAPER_INTERVENTIONS = "zeroed -33.7 / -32.0, shuffled -23.7 / -22.0, cross -38.7 / -36.0 points (V*, RLBench)"
 METRIC = {"pointer-chase": "accuracy", "tabletop": "success"}
 COUNT = {"pointer-chase": "n", "tabletop": "n_rollouts"}      # examples / rollouts evaluated
+COUNT_WORD = {"pointer-chase": "held-out examples", "tabletop": "held-out rollouts"}
 COLUMNS = ("task", "variant", "run", "seed", "intervention", "metric", "value", "n",
            "train_seed", "eval_seed", "train_seconds", "eval_seconds", "commit")
 
@@ -147,6 +148,7 @@ def reproduce(plan: Plan, runs_dir: Path, out_dir: Path, jobs: int = 1, progress
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
+    code = commit()          # the code this invocation runs (read now: later edits do not count)
     runs_dir, out_dir = Path(runs_dir), Path(out_dir)
     todo = []
     for task in plan.tasks:
@@ -161,6 +163,7 @@ def reproduce(plan: Plan, runs_dir: Path, out_dir: Path, jobs: int = 1, progress
                              (plan.model_overrides or {}).get(task, {}),
                              (plan.train_overrides or {}).get(task, {})))
     threads = max(1, (os.cpu_count() or 1) // jobs)
+    trained = sum(not (Path(j[3]) / "metrics.json").exists() for j in todo)
     rows: list[dict] = []
     bar = tqdm(total=len(todo), desc="reproduce", disable=not progress)
     if jobs == 1:
@@ -174,7 +177,8 @@ def reproduce(plan: Plan, runs_dir: Path, out_dir: Path, jobs: int = 1, progress
                 bar.update()
     bar.close()
     results = _expand(plan, rows)
-    meta = {"command": command, "commit": commit(), "wall_seconds": round(time.perf_counter() - t0, 1),
+    meta = {"command": command, "commit": code, "wall_seconds": round(time.perf_counter() - t0, 1),
+            "runs_trained": trained, "runs_total": len(todo),
             "plan": {"tasks": list(plan.tasks), "seeds": list(plan.seeds), "analyses": list(plan.analyses),
                      "steps": plan.steps, "eval_n": plan.eval_n}}
     write_results(results, meta, out_dir)
@@ -203,26 +207,34 @@ def summarise(rows: list[dict], task: str, variant: str, intervention: str = "in
     vals = [r["value"] for r in rows if (r["task"], r["variant"], r["intervention"]) == key]
     if not vals:
         return None
+    seeds = [r["seed"] for r in rows if (r["task"], r["variant"], r["intervention"]) == key]
     return {"mean": float(np.mean(vals)), "std": float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0,
-            "seeds": len(vals)}
+            "seeds": len(vals), "values": [v for _, v in sorted(zip(seeds, vals, strict=True))]}
 
 
-def _fmt(s: dict | None) -> str:
-    return "—" if s is None else f"{s['mean']:.3f} ± {s['std']:.3f}"
+def _fmt(s: dict | None, per_seed: bool = False) -> str:
+    if s is None:
+        return "—"
+    text = f"{s['mean']:.3f} ± {s['std']:.3f}"
+    if per_seed and len(s.get("values", ())) > 1:
+        text += " (" + " / ".join(f"{v:.2f}" for v in s["values"]) + ")"
+    return text
 
 
 def verdict(method: dict | None, other: dict | None) -> str:
     """How the toy's method compares with another variant: by the mean, and whether the gap
-    exceeds the larger spread over seeds."""
+    exceeds the larger spread over seeds; with the gap relative to the variant's mean (the
+    paper reports relative gains, e.g. +16.3 % for flow over L2)."""
     if method is None or other is None:
         return "—"
     gap = method["mean"] - other["mean"]
     spread = max(method["std"], other["std"])
+    rel = f", {100 * gap / other['mean']:+.1f}% relative" if other["mean"] > 0 else ""
     if gap > spread:
-        return f"agrees ({gap:+.3f})"
+        return f"agrees ({gap:+.3f}{rel})"
     if gap > 0:
-        return f"same direction, within the seed spread ({gap:+.3f})"
-    return f"does not agree ({gap:+.3f})"
+        return f"same direction, within the seed spread ({gap:+.3f}{rel})"
+    return f"does not agree ({gap:+.3f}{rel})"
 
 
 def results_markdown(rows: list[dict], meta: dict) -> str:
@@ -230,18 +242,31 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
     lines = ["# Toy-scale reproduction of the paper's analyses", "",
              "Written by `unildr-lab reproduce`; every number below is read from `results.json`.", "",
              f"- command: `{meta.get('command', 'unildr-lab reproduce')}`",
-             f"- commit: `{meta['commit']}`; wall time: {meta['wall_seconds']:.0f} s",
+             f"- commit: `{meta['commit']}`; wall time: {meta['wall_seconds']:.0f} s"
+             + (f" (this invocation trained {meta['runs_trained']} of {meta['runs_total']} runs; the "
+                "others were read from its runs folder)" if meta.get("runs_total") is not None
+                and meta["runs_trained"] < meta["runs_total"] else ""),
+             "- training steps: " + ", ".join(
+                 f"{t}: {(meta['plan'].get('steps') or {}).get(t) or 'the task preset'}" for t in tasks)
+             + "; evaluated on " + ", ".join(
+                 f"{(meta['plan'].get('eval_n') or {}).get(t, 100)} {COUNT_WORD[t]} ({t})" for t in tasks),
              f"- seeds: {meta['plan']['seeds']} (train seed s, held-out data seed {EVAL_SEED_OFFSET} + s); "
              "mean ± std over seeds of per-example correctness (pointer-chase: answer accuracy; "
              "tabletop: rollout success)",
+             "- table cells: mean ± std over seeds (each seed's value in seed order)",
              "- verdict: the method's mean minus the variant's; 'agrees' only when the gap exceeds the "
-             "larger std over seeds", ""]
+             "larger std over seeds"]
+    left = [t for t in TASKS if t not in tasks]
+    if left:
+        lines.append(f"- this run covers {', '.join(tasks)} only; not run: {', '.join(left)}")
+    lines.append("")
     for name in meta["plan"]["analyses"]:
         spec = ANALYSES[name]
         lines += [f"## {name}", "", f"Paper: {spec['paper']}.", "",
                   "| variant | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
         for v in spec["variants"]:
-            cells = [(_fmt(summarise(rows, t, v)) if t in VARIANTS[v].tasks else "n/a") for t in tasks]
+            cells = [(_fmt(summarise(rows, t, v), per_seed=True) if t in VARIANTS[v].tasks else "n/a")
+                     for t in tasks]
             lines.append(f"| `{v}` | " + " | ".join(cells) + " |")
         lines.append("")
         for t in tasks:
@@ -257,7 +282,7 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
         cells = []
         for t in tasks:
             s, base = summarise(rows, t, "unildr", iv), summarise(rows, t, "unildr")
-            cells += [_fmt(s), "—" if s is None or base is None or iv == "intact"
+            cells += [_fmt(s, per_seed=True), "—" if s is None or base is None or iv == "intact"
                       else f"{s['mean'] - base['mean']:+.3f}"]
         lines.append(f"| {iv} | " + " | ".join(cells) + " |")
     lines.append("")
@@ -279,6 +304,18 @@ def write_results(rows: list[dict], meta: dict, out_dir: Path) -> None:
     stored = json.loads((out_dir / "results.json").read_text())        # RESULTS.md reads the file
     _write_text(out_dir / "RESULTS.md", results_markdown(stored["rows"], stored["meta"]))
     plot_results(stored["rows"], stored["meta"], out_dir)
+
+
+def report(out_dir: Path) -> dict:
+    """Rewrite ``RESULTS.md`` and the figures from an existing ``out_dir/results.json`` (no
+    training, no evaluation; the stored meta, wall time and commit are kept)."""
+    path = Path(out_dir) / "results.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: run `unildr-lab reproduce` first")
+    stored = json.loads(path.read_text())
+    _write_text(Path(out_dir) / "RESULTS.md", results_markdown(stored["rows"], stored["meta"]))
+    plot_results(stored["rows"], stored["meta"], Path(out_dir))
+    return stored
 
 
 def _write_text(path: Path, text: str) -> None:

@@ -298,7 +298,7 @@ def generate_chain(model, examples: list[Example], steps: int | None = None,
     like = model.embed.latent_in.weight
     while bool(active.any()):
         noise = torch.randn(B, cfg.n_query, cfg.d_latent, generator=generator,
-                            dtype=like.dtype).to(dev)
+                            dtype=like.dtype).to(dev) * cfg.latent_temperature
         out = _sample_block(model, prefix, noise, steps, method, return_trajectory)
         z = out[-1] if return_trajectory else out                                   # (B, Q, d)
         for b in active.nonzero().flatten().tolist():
