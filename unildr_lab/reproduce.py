@@ -301,9 +301,7 @@ def write_results(rows: list[dict], meta: dict, out_dir: Path) -> None:
     w.writeheader()
     w.writerows(flat)
     _write_text(out_dir / "results.csv", buf.getvalue())
-    stored = json.loads((out_dir / "results.json").read_text())        # RESULTS.md reads the file
-    _write_text(out_dir / "RESULTS.md", results_markdown(stored["rows"], stored["meta"]))
-    plot_results(stored["rows"], stored["meta"], out_dir)
+    report(out_dir)                                                     # RESULTS.md reads the file
 
 
 def report(out_dir: Path) -> dict:

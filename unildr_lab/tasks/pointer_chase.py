@@ -27,7 +27,7 @@ nor ``direct`` got past it within our budgets; on the 2 x 2 grid, with one noisy
 the reasoner gets past it after about 750-1100 steps *if the learning rate is still high then*
 (with a 1500-step cosine schedule it has decayed too far), which took 2000 steps. Four noisy
 draws per block (``diffusion_samples=4``: four samples of the flow loss per block for about a
-tenth more per step) get there within 1200. Batches of 16 halve the cost of a step, but then the
+fifth more per step) get there within 1200. Batches of 16 halve the cost of a step, but then the
 three seeds reached 0.94, 0.80 and 0.25 (and seed 2 0.24 with four draws).
 With repeated colours ``direct`` scored well above chance from colour statistics alone, without
 following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
