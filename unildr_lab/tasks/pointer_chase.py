@@ -16,7 +16,7 @@ reached after following h pointers. ::
 Each step holds what the next one needs (where the pointer goes), so one step of the chain is
 one look-up in the grid; a ``direct`` model must chain all h look-ups inside its layers.
 
-The default design (2 x 2 grid, a colour of its own for every cell, 1-6 hops; hidden 64, 1200
+The default design (2 x 2 grid, a colour of its own for every cell, 1-4 hops; hidden 64, 1200
 training steps of 32 at 3e-3, 4 noisy draws of every block in the diffusion pass) is the one
 where the claim holds; what we changed and why (measured, see the README): every later block
 needs a look-up into the grid keyed by a *computed* value (the previous thought), and such
@@ -29,6 +29,9 @@ the reasoner gets past it after about 750-1100 steps *if the learning rate is st
 draws per block (``diffusion_samples=4``: four samples of the flow loss per block for about a
 fifth more per step) get there within 1200. Batches of 16 halve the cost of a step, but then the
 three seeds reached 0.94, 0.80 and 0.25 (and seed 2 0.24 with four draws).
+Up to 4 hops instead of 6 (chains of 2-5 steps instead of 2-7) make a step about a sixth
+cheaper (fewer packed tokens), which brought the default run to about two minutes on 2 cores;
+the look-ups the generator must learn are the same ones, so the plateau is left as before.
 With repeated colours ``direct`` scored well above chance from colour statistics alone, without
 following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
 are factored (row one-hot, column one-hot) and step images are one pooled token, which keeps
@@ -72,7 +75,7 @@ class PointerChaseConfig:
     distinct_colours: bool = True  # every cell has its own colour (needs n_colours >= G*G)
     cell_px: int = 5              # P: each cell is P x P pixels (P >= max(G, 5))
     min_hops: int = 1
-    max_hops: int = 6
+    max_hops: int = 4
     feature_dim: int = 48         # F of an image patch token
     encoder_seed: int = 1234
 
