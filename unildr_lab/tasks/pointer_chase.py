@@ -31,7 +31,8 @@ fifth more per step) get there within 1200. Batches of 16 halve the cost of a st
 three seeds reached 0.94, 0.80 and 0.25 (and seed 2 0.24 with four draws).
 Up to 4 hops instead of 6 (chains of 2-5 steps instead of 2-7) make a step about a sixth
 cheaper (fewer packed tokens), which brought the default run to about two minutes on 2 cores;
-the look-ups the generator must learn are the same ones, so the plateau is left as before.
+the look-ups to learn are the same ones, and three seeds reached 0.76, 1.00 and 0.99 within
+the same 1200 steps (0.998, 0.786, 1.000 at 1-6 hops).
 With repeated colours ``direct`` scored well above chance from colour statistics alone, without
 following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
 are factored (row one-hot, column one-hot) and step images are one pooled token, which keeps
