@@ -13,9 +13,13 @@ $(STAMP): environment.txt pyproject.toml
 
 setup: $(STAMP)
 
-## The main job: JupyterLab on notebooks/, bound to 127.0.0.1.
+## The main job: JupyterLab on notebooks/, bound to 127.0.0.1 (as root too: containers run as root).
+## LAB_DIR and LAB_ARGS (extra jupyter options, e.g. --port=8899) are for tests and other setups.
+LAB_DIR  ?= notebooks
+LAB_ARGS ?=
 lab: $(STAMP)
-	.venv/bin/jupyter lab --ip=127.0.0.1 --no-browser --notebook-dir=notebooks
+	.venv/bin/jupyter lab --ip=127.0.0.1 --no-browser --notebook-dir=$(LAB_DIR) \
+	  $$(if [ "$$(id -u)" = 0 ]; then echo --allow-root; fi) $(LAB_ARGS)
 
 ## The whole test suite: unit tests, then every notebook with nbval in fast mode.
 test: $(STAMP)

@@ -1,4 +1,4 @@
-"""Cached vs uncached block generation (SPEC §3.3): the prefix KV cache lets each ODE step run
+"""Cached vs uncached block generation (docs/design.md#inference): the prefix KV cache lets each ODE step run
 only the noisy block's Q tokens instead of the whole sequence.
 
     python benchmarks/generation_cache.py [--blocks 1 2 4 8] [--steps 10] [--reps 5]

@@ -1,4 +1,4 @@
-"""Uni-LaDiR on the full-size Janus-Pro-1.5B architecture, on CPU (SPEC §5).
+"""Uni-LaDiR on the full-size Janus-Pro-1.5B architecture, on CPU (docs/design.md#backbones).
 
     OMP_NUM_THREADS=2 python benchmarks/janus_scale.py [--steps 3] [--batch 2] [--lora-rank 8]
 

@@ -1,4 +1,6 @@
-"""All speed measurements of SPEC §8, each a ratio against its alternative, in one process.
+"""All speed measurements of the kit, each a ratio against its alternative, in one process.
+
+What is measured and why: docs/design.md#what-counts-as-working; the last results: docs/benchmarks.md.
 
     .venv/bin/python benchmarks/run.py            # full run (a few minutes), writes figures/benchmarks.json
     .venv/bin/python benchmarks/run.py --quick    # smoke run with tiny sizes (seconds)
@@ -107,7 +109,7 @@ def checks(res: dict) -> dict:
 
 
 def table(res: dict) -> str:
-    """The results as Markdown tables (what the README shows)."""
+    """The results as Markdown tables (``docs/benchmarks.md``, via ``python -m unildr_lab.docs_gen``)."""
     out = ["**1. Packed training step vs per-stream loop** (forward + backward of the joint loss)", "",
            "| batch | K | x tokens | packed s | loop s | speed-up | matmul FLOP ratio |",
            "|---|---|---|---|---|---|---|"]

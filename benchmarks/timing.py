@@ -3,9 +3,8 @@
 Times are CPU seconds of the benchmark's thread (:data:`clock`, ``time.thread_time``), not wall
 seconds. The work is single-threaded and compute-bound, so on an idle machine the two agree; on
 a shared one (this kit's 2-core machine runs other people's jobs) the scheduler takes the core
-away for stretches that wall time counts and CPU time does not: a 512 x 512 matmul loop took
-0.27 s of wall time for 0.09 s of CPU time there, and wall-clock ratios swung by 30 % between
-runs.
+away for stretches that wall time counts and CPU time does not, so wall-clock ratios of two
+runs of the same code can differ widely while their CPU-time ratios agree.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""The packed training step (SPEC §3.2) against a loop of one forward pass per stream.
+"""The packed training step against a loop of one forward pass per stream.
+
+The three packed passes: docs/design.md#the-three-packed-passes-and-their-masks.
 
     python benchmarks/training_step.py [--blocks 2 4 8] [--batch 16] [--reps 5]
 

@@ -1,4 +1,6 @@
-"""The reasoning chain of SPEC §3.1: task input ``x``, teacher steps ``s_i``, output ``y``.
+"""The reasoning chain: task input ``x``, teacher steps ``s_i``, output ``y``.
+
+In the kit's words: docs/design.md#the-reasoning-chain.
 
 A training example is ``(x, steps, y)``:
 
@@ -67,14 +69,14 @@ class Step:
 
 @dataclass
 class Example:
-    """``(x, steps, y)`` of SPEC §3.1; ``meta`` carries task facts (hop count, task family, ...)."""
+    """``(x, steps, y)`` (docs/design.md#the-reasoning-chain); ``meta``: task facts (hops, family, ...)."""
 
     inputs: list[Piece]
     steps: list[Step]
     output: Piece
     meta: dict = field(default_factory=dict)
     # pieces the action stream reads before its queries: e.g. the robot state at the
-    # decision time, when a chain made at an earlier reasoning update is reused (SPEC §4)
+    # decision time, when a chain made at an earlier reasoning update is reused (docs/design.md#toy-tasks)
     output_context: list[Piece] = field(default_factory=list)
 
     @property

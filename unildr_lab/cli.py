@@ -1,4 +1,4 @@
-"""The ``unildr-lab`` command line (SPEC §7): train, evaluate, variants."""
+"""The ``unildr-lab`` command line (docs/design.md#commands): train, evaluate, variants."""
 
 from __future__ import annotations
 
@@ -187,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .threads import set_default
+    set_default()            # one thread for the tiny models unless UNILDR_THREADS / OMP_NUM_THREADS
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

@@ -5,7 +5,7 @@ One packed pass per encoder path, order ``[s_1; q; s_2; q; ...]``, under
 projected to ``d_latent`` (and layer-normed, see ``UniLaDiRConfig.latent_norm``), are
 ``z_i*``. The ``unified`` path shares the reasoner's backbone, the learnable query block
 ``q`` and the output projection across every modality; a ``separate`` path (one per
-modality not routed through the unified encoder, SPEC §3.4) owns a backbone of the same
+modality not routed through the unified encoder, docs/design.md#variants) owns a backbone of the same
 architecture, its own ``q``, output projection and feature embedding.
 """
 

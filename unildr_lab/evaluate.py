@@ -1,4 +1,4 @@
-"""Evaluation of a trained model on a task's held-out examples (SPEC §7, §8).
+"""Evaluation of a trained model on a task's held-out examples (docs/design.md#commands).
 
 Generation draws its noise from a ``torch.Generator`` seeded with the data seed, so the
 ``intact`` and intervened conditions are paired (same chains before the intervention),

@@ -1,4 +1,4 @@
-"""A live leak check (SPEC §8): does a backbone honour a mask at every layer?
+"""A live leak check (docs/design.md#what-counts-as-working): does a backbone honour a mask at every layer?
 
 For each position j, perturb the input embedding at j and record which rows' outputs
 change. A row i may change only if j is *reachable* from i through the mask (its

@@ -1,6 +1,8 @@
-"""Packed layouts and attention masks of the three training passes (SPEC §3.2, paper App. A).
+"""Packed layouts and attention masks of the three training passes (paper App. A.1).
 
-Convention (SPEC §2): a mask is a ``torch.bool`` tensor ``[L, L]`` and
+The rules in the kit's words: docs/design.md#the-three-packed-passes-and-their-masks.
+
+Convention (docs/design.md#conventions): a mask is a ``torch.bool`` tensor ``[L, L]`` and
 ``mask[i, j]`` is True iff position ``i`` may read position ``j`` (rows attend to
 columns). The diagonal is always True, so no row is empty.
 

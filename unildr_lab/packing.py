@@ -9,8 +9,8 @@ Rows: with ``pack=True`` (training) several short examples share a row of length
 ``L = max L_b`` (first fit, longest first) and the row's mask is block-diagonal: each
 example's own mask on its block, nothing across blocks, padding reads only itself. A token
 sees exactly what it sees alone, at the same position ids, so the pass computes the same
-function of each example; the backbone just processes fewer padding tokens (about 30 % of
-a pointer-chase batch padded one example per row). ``pack=False``: one example per row.
+function of each example; the backbone just processes fewer padding tokens (chains of different
+lengths leave much of a one-example-per-row batch as padding). ``pack=False``: one example per row.
 """
 
 from __future__ import annotations

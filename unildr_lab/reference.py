@@ -1,6 +1,7 @@
 """The joint loss of :meth:`UniLaDiR.loss` computed the naive way: one forward pass per stream.
 
-``model.loss`` packs every stream of an example into three passes (SPEC §3.2). This module
+``model.loss`` packs every stream of an example into three passes
+(docs/design.md#the-three-packed-passes-and-their-masks). This module
 computes the same :class:`LossTerms` without packing, as a user would who builds, for each
 stream, its own sequence holding exactly the prefix that stream may read:
 

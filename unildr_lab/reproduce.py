@@ -1,5 +1,5 @@
-"""``unildr-lab reproduce``: every ablation of SPEC §3.4 and the latent-intervention table, at toy
-scale, three seeds (paper §4.3-4.4, App. B.3-B.4).
+"""``unildr-lab reproduce``: every ablation (docs/design.md#variants) and the latent-intervention table,
+at toy scale, three seeds (paper §4.3-4.4, App. B.3-B.4).
 
     runs    = task x variant x seed          (trained once each; aliases share a run)
     rows    = run x intervention             (one evaluation each, on held-out data)

@@ -1,4 +1,4 @@
-"""Named presets of the method and its ablations (SPEC §3.4, paper §4.3-4.4, App. B.3).
+"""Named presets of the method and its ablations (docs/design.md#variants, paper §4.3-4.4, App. B.3).
 
 A variant is a set of :class:`UniLaDiRConfig` field values; every variant of a task shares
 data, training steps, loss weights and the number and width of thought tokens. ``unildr``

@@ -1,7 +1,7 @@
 """Loaders for real data layouts; they read local paths only, never the network.
 
 ``zebra_cot``: Zebra-CoT Parquet rows -> chains of interleaved text and image steps
-(SPEC §4), plus a writer for small files in the same layout, for tests and notebooks.
+(docs/design.md#toy-tasks), plus a writer for small files in the same layout, for tests and notebooks.
 """
 
 from unildr_lab.datasets.zebra_cot import (

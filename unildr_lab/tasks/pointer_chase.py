@@ -1,4 +1,4 @@
-"""``pointer-chase``: the VLM toy of SPEC §4 (text + image teacher steps).
+"""``pointer-chase``: the VLM toy of docs/design.md#toy-tasks (text + image teacher steps).
 
 An RGB image shows a ``G x G`` grid. Every cell has a colour and a *pointer* to another
 cell, drawn inside the cell: in its top pixel row a white pixel at the column of the
@@ -18,22 +18,15 @@ one look-up in the grid; a ``direct`` model must chain all h look-ups inside its
 
 The default design (2 x 2 grid, a colour of its own for every cell, 1-4 hops; hidden 64, 1200
 training steps of 32 at 3e-3, 4 noisy draws of every block in the diffusion pass) is the one
-where the claim holds; what we changed and why (measured, see the README): every later block
-needs a look-up into the grid keyed by a *computed* value (the previous thought), and such
-look-ups sit on a long plateau before they are learned. The continuation pass learns its part
-within some 400 steps; what is slow is the *generator* learning to produce the next thought
-from the previous one (the diffusion loss). On a 3 x 3 grid with 6 colours neither the reasoner
-nor ``direct`` got past it within our budgets; on the 2 x 2 grid, with one noisy draw per block,
-the reasoner gets past it after about 750-1100 steps *if the learning rate is still high then*
-(with a 1500-step cosine schedule it has decayed too far), which took 2000 steps. Four noisy
-draws per block (``diffusion_samples=4``: four samples of the flow loss per block for about a
-fifth more per step) get there within 1200. Batches of 16 halve the cost of a step, but then the
-three seeds reached 0.94, 0.80 and 0.25 (and seed 2 0.24 with four draws).
-Up to 4 hops instead of 6 (chains of 2-5 steps instead of 2-7) make a step about a sixth
-cheaper (fewer packed tokens), which brought the default run to about two minutes on 2 cores;
-the look-ups to learn are the same ones, and three seeds reached 0.76, 1.00 and 0.99 within
-the same 1200 steps (0.998, 0.786, 1.000 at 1-6 hops).
-With repeated colours ``direct`` scored well above chance from colour statistics alone, without
+where the claim holds. Every later block needs a look-up into the grid keyed by a *computed*
+value (the previous thought), and such look-ups sit on a long plateau before they are learned.
+The continuation pass learns its part early; what is slow is the *generator* learning to
+produce the next thought from the previous one (the diffusion loss). Four noisy draws per block
+(``diffusion_samples=4``) give four samples of the flow loss per block for a few more tokens,
+which gets the generator past the plateau within the preset's steps while the learning rate is
+still high; up to 4 hops (chains of 2-5 steps) keep the packed sequences short. The tuning that
+led here, each try with its command, is in docs/lab-notes.md; the measured status of the shipped
+checkpoints and of ``reproduce`` is in docs/results.md.
 following the pointers; ``distinct_colours`` makes the answer name the cell reached. Cell codes
 are factored (row one-hot, column one-hot) and step images are one pooled token, which keeps
 the continuation targets informative and the packed sequences short. The 2 x 2 grid has only

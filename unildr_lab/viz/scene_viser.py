@@ -1,8 +1,9 @@
 """Show a tabletop scene in viser: its point cloud, the gripper frame and a trajectory line;
 and latent flow trajectories in 3-D as polylines.
 
-Offline by construction (SPEC §8): :func:`start_server` binds 127.0.0.1 by default, on a
-free port when none is given; :func:`serving` is the context manager that stops it again::
+Offline by construction (docs/design.md#what-counts-as-working): :func:`start_server` binds
+127.0.0.1 by default, on a free port when none is given; :func:`serving` is the context manager
+that stops it again::
 
     with serving() as server:
         handles = add_scene(server, scene, point_cloud(scene), trajectory=path_xyz)
