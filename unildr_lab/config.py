@@ -39,7 +39,7 @@ class UniLaDiRConfig:
     action_horizon: int = 4
     max_answer_tokens: int = 16
     max_target_tokens: int = 64       # longest continuous target stream (learned placeholders)
-    # thought blocks (SPEC §2)
+    # thought blocks (docs/design.md#conventions)
     n_query: int = 4                  # thought tokens per block (paper: 4)
     d_latent: int = 512               # width of a thought token (paper: 512)
     latent_norm: bool = True          # z* = LayerNorm(W_out h): unit-scale tokens for the flow
@@ -47,7 +47,7 @@ class UniLaDiRConfig:
     predicted_chain: float = 0.0      # training only: fraction of examples whose pass 2 reads the
                                       # generator's own estimates sg(z_hat) instead of z* (model.loss)
     max_blocks: int = 8
-    # the method and its ablations (SPEC §3.4); each field selects a small strategy
+    # the method and its ablations (docs/design.md#variants); each field selects a small strategy
     reasoning: bool = True            # False = the `direct` baseline (K = 0)
     encoding: str = "unified"
     unified_modalities: tuple[str, ...] | None = None   # None = every modality (with "unified")
@@ -55,10 +55,10 @@ class UniLaDiRConfig:
     generator: str = "flow"
     flow_prediction: str = "velocity"   # thought-block flow head: the velocity or the clean block
     diffusion_samples: int = 1        # training only: noisy draws of every block per diffusion pass
-                                      # (flow only; masks.diffusion_mask(samples=); 1 = SPEC §3.2)
+                                      # (flow only; masks.diffusion_mask(samples=); 1 = one draw per block)
     action_prediction: str = "velocity"  # action flow head: the velocity or the clean chunk (generators.py)
     schedule: str = "joint"
-    mot: bool = False                 # mixture of transformers: reasoning + action expert
+    mot: bool = False                 # mixture of transformers: reasoning + action expert (mot.py)
     # losses (paper: lambda_y = 2, lambda = 5)
     lambda_y: float = 2.0
     lambda_diff: float = 5.0

@@ -3,10 +3,11 @@
 * :class:`FeatureEmbed` — modality-specific encoding of x pieces and teacher steps
   ``s_i``: token embedding for text, a linear adapter ``F_m -> D`` per continuous
   modality, plus a learned modality and stream-kind embedding. A separate encoder path
-  (SPEC §3.4) owns its own copy.
+  (``docs/design.md#variants``) owns its own copy.
 * :class:`Embedder` — adds what only the reasoner reads: thought blocks
   (``W_in z``, width ``d_latent -> D``), the flow-time embedding of noisy blocks, the
-  learned placeholders of continuous target streams, and the action-query inputs.
+  learned placeholders of continuous target streams, and the parameters of the action-query
+  inputs (what is done with them: :mod:`.action_head`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from .action_head import action_queries
 from .chain import MODALITIES, Piece
 from .config import UniLaDiRConfig
 from .masks import KINDS
@@ -130,8 +132,6 @@ class Embedder(nn.Module):
         return self.text_streams([ids], kind)
 
     def actions(self, a_t: Tensor, t: Tensor, time_emb: Tensor | None = None) -> Tensor:
-        """Noisy action chunk a_t (N, H, A) at flow time t (N,) -> action-query inputs (N, H, D);
-        ``time_emb`` (N, D) replaces ``self.time(t)`` when it is already known."""
-        time_emb = self.time(t) if time_emb is None else time_emb
-        return (self.action_in(a_t) + self.action_pos[: a_t.shape[1]] + time_emb[:, None, :]
-                + self.features.kind_vec("output"))
+        """Action-query inputs (N, H, D) of a noisy chunk a_t (N, H, A) at flow time t (N,):
+        :func:`.action_head.action_queries`."""
+        return action_queries(self, a_t, t, time_emb)

@@ -1,4 +1,4 @@
-"""Flow matching in latent space (SPEC §2, paper Eq. 4 and App. B.2).
+"""Flow matching in latent space (``docs/design.md#conventions``, paper Eq. 4 and App. B.2).
 
 Time runs from noise to data: ``t = 0`` is noise ``eps``, ``t = 1`` is data ``z*``.
 

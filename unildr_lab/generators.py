@@ -1,4 +1,5 @@
-"""Latent generators: how the reasoner learns to produce the next thought block (SPEC §3.4).
+"""Latent generators: how the reasoner learns to produce the next thought block
+(``docs/design.md#variants``).
 
 Each generator is a small strategy object; the model never tests which one it has.
 
@@ -11,7 +12,8 @@ Each generator is a small strategy object; the model never tests which one it ha
   directly, trained with squared L2 or ``1 - cos``; sampling is one forward pass.
 
 ``predict(z (N, Q, d), t (N,)) -> (N, Q, d)`` is the only thing a generator knows of the
-network (as in facebookresearch/flow_matching: the method never sees the model).
+network (as in facebookresearch/flow_matching: the method never sees the model). The action
+head integrates its chunks with a :class:`FlowGenerator` too (:mod:`.action_head`).
 """
 
 from __future__ import annotations
@@ -51,8 +53,8 @@ class FlowGenerator:
       the same velocity loss and sampling the same ODE; only what the network has to output
       differs. At ``t = 0`` the velocity head must output ``E[z*|x] - eps``, i.e. copy the
       noise through while it learns the conditional mean; the clean head outputs
-      ``E[z*|x]`` and never sees the noise in its target, which the toys learn far faster
-      (see the tabletop task's design notes).
+      ``E[z*|x]`` and never sees the noise in its target, an easier target to learn
+      (the tabletop preset uses it; see that task's design notes).
     """
 
     name = "flow"
@@ -62,11 +64,6 @@ class FlowGenerator:
         if prediction not in FLOW_PREDICTIONS:
             raise ValueError(f"flow prediction must be one of {FLOW_PREDICTIONS}, got {prediction!r}")
         self.prediction = prediction
-
-    def head_target(self, noise: Tensor, data: Tensor) -> Tensor:
-        """What the head is trained to output for a path from ``noise`` to ``data``: v* or the
-        clean sample (the action head's target; thought blocks go through :meth:`loss`)."""
-        return flow.velocity_target(noise, data) if self.prediction == "velocity" else data
 
     def velocity(self, out: Tensor, z_t: Tensor, t: Tensor) -> Tensor:
         """The network's output (N, Q, d) at ``z_t`` (N, Q, d), time ``t`` (N,) -> velocity."""

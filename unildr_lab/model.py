@@ -1,17 +1,22 @@
 """``UniLaDiR``: the encoder, the reasoner and the output heads on one shared backbone (paper §3).
 
-Training (:meth:`UniLaDiR.loss`) runs the three packed passes of SPEC §3.2:
+Training (:meth:`UniLaDiR.loss`) runs the three packed passes
+(``docs/design.md#the-three-packed-passes-and-their-masks``):
 
 1. latent encoding ``[s_1; q; ...; s_K; q] -> z_i*``            (:mod:`.encoder`)
 2. continuation ``[x; z_1*; s_2; z_2*; ...; z_K*; y]``         -> ``L_cont``, ``L_out``, stop CE
+                                                                   (:mod:`.continuation`)
 3. diffusion ``[x; z_1^t; z_1*; ...; z_K^t; z_K*]``            -> ``L_diff``
 
 and returns :class:`LossTerms` with ``total = cont + lambda_y * out + lambda_stop * stop +
 lambda * diff`` (paper Eq. 3 and 5). Token losses are means over tokens (and over feature
 dimensions for continuous targets), so ``lambda`` weighs comparable quantities whatever K is;
-the paper writes sums over blocks, which only rescales the terms.
+the paper writes sums over blocks, which only rescales the terms. :mod:`.reference` computes
+the same losses unpacked, one sequence at a time: read it next to this file.
 
-Inference (:meth:`UniLaDiR.generate`) lives in :mod:`.sampler`.
+Where the parts live: the thought-block generator in :mod:`.generators`, the action output in
+:mod:`.action_head`, the reasoning / action experts in :mod:`.mot`; inference
+(:meth:`UniLaDiR.generate`) in :mod:`.sampler`.
 """
 
 from __future__ import annotations
@@ -19,21 +24,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from . import flow
+from . import mot
+from .action_head import ActionHead, context_embeds
 from .backbones import build_backbone
 from .chain import Example, validate_example, values_ok
 from .config import UniLaDiRConfig
+from .continuation import continuation_losses
 from .embed import Embedder
 from .encoder import LatentEncoder
-from .generators import FlowGenerator, make_generator
+from .generators import make_generator
 from .heads import Heads
-from .masks import continuation_mask, diffusion_mask, prefix_mask, reconstruction_mask
-from .numerics import at_least_f32
+from .masks import diffusion_mask
 from .packing import Canvas, Packed
-from .vocab import EOT
 
 
 @dataclass
@@ -50,14 +54,6 @@ class LossTerms:
         return {k: float(getattr(self, k).detach()) for k in ("cont", "out", "stop", "diff", "total")}
 
 
-def output_length(cfg: UniLaDiRConfig, ex: Example) -> int:
-    """Length of the y stream: ``[<sot>; a_1..a_n]`` for text; for actions the output context
-    (e.g. the current robot state) followed by H action queries."""
-    if cfg.output == "text":
-        return ex.output.length + 1
-    return sum(p.length for p in ex.output_context) + cfg.action_horizon
-
-
 class UniLaDiR(nn.Module):
     def __init__(self, cfg: UniLaDiRConfig, backbone: nn.Module | None = None):
         super().__init__()
@@ -69,7 +65,7 @@ class UniLaDiR(nn.Module):
         self.embed = Embedder(cfg)
         self.heads = Heads(cfg)
         self.generator = make_generator(cfg.generator, cfg.flow_prediction)
-        self.action_flow = FlowGenerator(cfg.action_prediction)   # the action head is always flow
+        self.action_flow = ActionHead(cfg.action_prediction)   # always flow matching (.action_head)
         self.encoder = (LatentEncoder(cfg, self.backbone, self.embed.features)
                         if cfg.reasoning else None)
         if cfg.reasoning and cfg.schedule == "separate-stage":
@@ -146,135 +142,16 @@ class UniLaDiR(nn.Module):
 
     def context_embeds(self, ex: Example) -> Tensor:
         """The output context of an example, embedded as part of the output stream: (C, D)."""
-        if not ex.output_context:
-            return self.embed.latent_in.weight.new_zeros(0, self.cfg.hidden_size)
-        return torch.cat(self.embed.features.pieces(ex.output_context, kind="output"))
+        return context_embeds(self.embed, self.cfg.hidden_size, ex)
 
     def _run(self, p: Packed) -> Tensor:
-        experts = p.experts if self.cfg.mot else None
-        h = self.backbone(p.embeds, p.mask, p.positions, experts)              # (B, L, D)
+        h = self.backbone(p.embeds, p.mask, p.positions, mot.expert_ids(self.cfg, p.experts))  # (B, L, D)
         return h.reshape(-1, h.shape[-1])                                       # (B*L, D)
 
     # --- pass 2: continuation prediction -------------------------------------------------
-    def _target_steps(self, ex: Example, K: int) -> list[int]:
-        kind = self.cfg.latent_target
-        if kind == "cont":
-            return list(range(1, K))        # steps 2..K (0-based indices)
-        if kind == "recon":
-            return list(range(K))           # every step reconstructs itself
-        return []                           # frozen: no intermediate objective
-
     def _continuation(self, examples, z_star, xs):
-        cfg = self.cfg
-        layouts, tsteps = [], []
-        for ex, z, x in zip(examples, z_star, xs, strict=True):
-            K = z.shape[0]
-            ts = self._target_steps(ex, K)
-            tl = [ex.steps[i].gt.shape[0] for i in ts]
-            tt = [ex.steps[i].modality == "text" for i in ts]
-            y_len, y_text = output_length(cfg, ex), cfg.output == "text"
-            if cfg.latent_target == "recon":
-                layouts.append(reconstruction_mask(x.shape[0], cfg.n_query, K, tl, tt, y_len, y_text))
-            elif cfg.latent_target == "cont":
-                layouts.append(continuation_mask(x.shape[0], cfg.n_query, K, tl, tt, y_len, y_text))
-            else:
-                layouts.append(prefix_mask(x.shape[0], cfg.n_query, K, y_len, y_text))
-            tsteps.append(ts)
-        canvas = Canvas(layouts, cfg.hidden_size, self.embed.latent_in.weight)
-        g = _Gather()
-        if cfg.output == "action":   # flow-matching action head: noisy chunk at t ~ U[0, 1]
-            a = torch.stack([ex.output.data for ex in examples]).to(canvas.like)   # (B, H, A)
-            eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
-            act_in = self.embed.actions(flow.interpolate(eps, a, t), t)           # (B, H, D)
-            act_v = self.action_flow.head_target(eps, a)   # v* or the clean chunk (B, H, A)
-        # Walk the layouts once, collecting where each source goes; then embed each source in
-        # one call and place it in one piece (per-segment slices would cost a node each).
-        x_at, clean_at, clean_src, text_at, text_ids, out_at, out_ids = [], [], [], [], [], [], []
-        holders: dict[str, tuple[list, list[int]]] = {}       # modality -> (spans, lengths)
-        ctx_at, ctx_pieces, act_at = [], [], []
-        n0 = 0
-        for b, (ex, z) in enumerate(zip(examples, z_star, strict=True)):
-            K = z.shape[0]
-            ts = iter(tsteps[b])
-            for seg in layouts[b][1]:
-                span = (b, seg.start, seg.length)
-                if seg.kind == "input":
-                    x_at.append(span)
-                    if cfg.reasoning:
-                        g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(K > 0))
-                elif seg.kind == "clean":
-                    clean_at.append(span)
-                    clean_src.append(n0 + seg.step - 1)
-                    g.add("stop", canvas.flat(b, seg.stop - 1, 1), int(seg.step < K))
-                elif seg.kind == "target":
-                    step = ex.steps[next(ts)]
-                    if seg.text:
-                        text_at.append(span)
-                        text_ids.append(step.gt)
-                        g.add("text_target", canvas.flat(*span), step.gt)
-                    else:
-                        spans, lengths = holders.setdefault(step.modality, ([], []))
-                        spans.append(span)
-                        lengths.append(seg.length)
-                        g.add("target:" + step.modality, canvas.flat(*span), step.gt)
-                elif cfg.output == "text":       # output y: the answer, then <eot>
-                    labels = torch.cat((ex.output.data, ex.output.data.new_full((1,), EOT)))
-                    out_at.append(span)
-                    out_ids.append(labels)
-                    g.add("answer", canvas.flat(*span), labels)
-                else:                            # output y: context, then the noisy action chunk
-                    C = sum(p.data.shape[0] for p in ex.output_context)
-                    if C:
-                        ctx_at.append((b, seg.start, C))
-                        ctx_pieces.extend(ex.output_context)
-                    act_at.append((b, seg.start + C, cfg.action_horizon))
-                    g.add("action", canvas.flat(*act_at[-1]), act_v[b])
-            n0 += K
-        if len(x_at) != len(examples):
-            raise AssertionError("every continuation layout has exactly one input segment")
-        canvas.put_spans(x_at, torch.cat(xs))
-        if clean_at:
-            z = torch.cat(z_star)                                                    # (N, Q, d)
-            if self.training and cfg.latent_noise:   # decoders that tolerate generated chains
-                z = z + cfg.latent_noise * torch.randn_like(z)
-            clean = self.embed.block(z, "clean")                                     # (N, Q, D)
-            canvas.put_spans(clean_at, clean[torch.tensor(clean_src)].reshape(-1, cfg.hidden_size))
-        if text_at:
-            canvas.put_spans(text_at, self.embed.text_streams(text_ids, "target"))
-        for modality, (spans, lengths) in holders.items():
-            canvas.put_spans(spans, self.embed.target_placeholders_many(modality, lengths))
-        if out_at:
-            canvas.put_spans(out_at, self.embed.text_streams(out_ids, "output"))
-        if ctx_at:
-            ctx = torch.cat(self.embed.features.pieces(ctx_pieces, kind="output"))
-            canvas.put_spans(ctx_at, ctx, expert=1)
-        if act_at:
-            canvas.put_spans(act_at, act_in.reshape(-1, cfg.hidden_size), expert=1)
-        h = self._run(canvas.build())
-        heads = self.heads
-        total, count = h.new_zeros(()), 0
-        if "text_target" in g:
-            idx, lab = g.get("text_target", h.device)
-            total = total + F.cross_entropy(at_least_f32(heads.lm(h[idx])), lab, reduction="sum")
-            count += idx.numel()
-        for key in g.keys("target:"):
-            idx, lab = g.get(key, h.device)
-            per_tok = (at_least_f32(heads.targets[key.split(":")[1]](h[idx])) - at_least_f32(lab)).pow(2)
-            total = total + per_tok.mean(-1).sum()        # squared L2 per feature, token sum
-            count += idx.numel()
-        cont = total / max(count, 1)
-        if cfg.output == "text":
-            idx, lab = g.get("answer", h.device)
-            out = F.cross_entropy(at_least_f32(heads.lm(h[idx])), lab)
-        else:
-            idx, lab = g.get("action", h.device)
-            out = F.mse_loss(at_least_f32(heads.action(h[idx])), at_least_f32(lab))
-        if "stop" in g:
-            idx, lab = g.get("stop", h.device)
-            stop = heads.stop_loss(h[idx], lab)
-        else:
-            stop = h.new_zeros(())
-        return cont, out, stop
+        """Pass 2: ``(L_cont, L_out, stop CE)``; see :func:`.continuation.continuation_losses`."""
+        return continuation_losses(self, examples, z_star, xs)
 
     # --- pass 3: diffusion ---------------------------------------------------------------
     def _diffusion(self, examples, z_star, xs, estimates: bool = False):
@@ -353,30 +230,3 @@ class UniLaDiR(nn.Module):
         """Decode the output from given chains (interventions); see :func:`unildr_lab.sampler.decode`."""
         from .sampler import decode
         return decode(self, examples, latents, **kw)
-
-
-class _Gather:
-    """Flat row indices and labels of each loss, collected while the canvas is filled."""
-
-    def __init__(self):
-        self._idx: dict[str, list[range]] = {}
-        self._lab: dict[str, list] = {}
-
-    def add(self, key: str, rows: range, label) -> None:
-        self._idx.setdefault(key, []).append(rows)
-        self._lab.setdefault(key, []).append(label)
-
-    def __contains__(self, key: str) -> bool:
-        return key in self._idx
-
-    def keys(self, prefix: str) -> list[str]:
-        return sorted(k for k in self._idx if k.startswith(prefix))
-
-    def get(self, key: str, device) -> tuple[Tensor, Tensor]:
-        idx = torch.tensor([r for rows in self._idx[key] for r in rows], dtype=torch.long, device=device)
-        labs = self._lab[key]
-        if isinstance(labs[0], int):
-            lab = torch.tensor(labs, dtype=torch.long)
-        else:
-            lab = torch.cat([torch.as_tensor(x) for x in labs])
-        return idx, lab.to(device)

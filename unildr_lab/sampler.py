@@ -1,9 +1,11 @@
-"""Inference (SPEC §3.3): generate thought blocks one at a time, stop on ``<eot>``, decode y.
+"""Inference: generate thought blocks one at a time, stop on ``<eot>``, decode y
+(``docs/design.md#inference``).
 
     encode x  ->  while stop head says <bot> and K < max_blocks:
                       eps ~ N(0, I);  z_K+1 = integrate v(z, t | x, z_<=K) from t = 0 to 1
                       append z_K+1 as a clean block
-              ->  greedy answer decoding (text) or the 10-step flow-matching action head
+              ->  greedy answer decoding (text) or the flow-matching action head
+                  (:mod:`.action_head`)
 
 The prefix ``[x; z_1; ...]`` lives in a KV cache, so each ODE step runs only the noisy
 block's ``Q`` tokens; its mask, positions and expert ids are made once per block
@@ -221,22 +223,7 @@ def decode_output(model, prefix: Prefix, examples: list[Example],
             end = (row == EOT).nonzero()
             answers.append(row[: int(end[0])] if len(end) else row)
         return answers, None
-    H, A = cfg.action_horizon, cfg.action_dim
-    like = model.embed.latent_in.weight
-    ctx = [model.context_embeds(ex) for ex in examples]
-    if len({c.shape[0] for c in ctx}) > 1:
-        raise ValueError("examples of one batch must have output contexts of the same length")
-    ctx = torch.stack(ctx).to(dev)                                                  # (B, C, D)
-    C = ctx.shape[1]
-    noise = torch.randn(B, H, A, generator=generator, dtype=like.dtype).to(dev) * cfg.action_temperature
-    step = prefix.prepare(C + H, torch.ones(C + H, C + H, dtype=torch.bool), expert=1)
-
-    def predict(a: Tensor, t: Tensor) -> Tensor:
-        emb = torch.cat((ctx, model.embed.actions(a, t, time_emb=prefix.times(t))), dim=1)  # (B, C+H, D)
-        h = prefix.read(emb, step)
-        return model.heads.action(h[:, C:])
-
-    return None, model.action_flow.sample(predict, noise, cfg.action_steps, "euler")
+    return None, model.action_flow.decode(model, prefix, examples, generator)   # .action_head
 
 
 def _stop_prob(model, h: Tensor) -> Tensor:
@@ -248,7 +235,8 @@ def generate(model, examples: list[Example], steps: int | None = None, method: s
              max_blocks: int | None = None, return_trajectory: bool = False,
              generator: torch.Generator | None = None, use_cache: bool = True,
              force_blocks: list[int] | None = None, decode: bool = True) -> Generation:
-    """Generate the latent chain with <bot> stopping, then the output (SPEC §3.3)."""
+    """Generate the latent chain with <bot> stopping, then the output
+    (``docs/design.md#inference``)."""
     gen, prefix = generate_chain(model, examples, steps, method, max_blocks, return_trajectory,
                                  generator, use_cache, force_blocks)
     if decode:

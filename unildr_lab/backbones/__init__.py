@@ -1,5 +1,7 @@
-"""Backbones under one protocol (SPEC §5): ``tiny`` here, ``janus`` in :mod:`.janus`."""
+"""Backbones under one protocol (``docs/design.md#backbones``): ``tiny`` here, ``janus`` in
+:mod:`.janus`; the mixture of transformers they host is described in :mod:`unildr_lab.mot`."""
 
+from ..mot import n_experts
 from .base import Backbone, BackboneError, KVCache
 from .tiny import TinyConfig, TinyTransformer
 
@@ -11,6 +13,6 @@ def build_backbone(cfg):
     if cfg.backbone == "tiny":
         return TinyTransformer(TinyConfig(hidden_size=cfg.hidden_size, num_layers=cfg.num_layers,
                                           num_heads=cfg.num_heads, max_positions=cfg.max_positions,
-                                          n_experts=2 if cfg.mot else 1))
+                                          n_experts=n_experts(cfg)))
     from .janus import build_janus_backbone  # transformers is imported only when asked for
     return build_janus_backbone(cfg)

@@ -1,10 +1,10 @@
-"""The backbone protocol shared by every backbone of the kit (SPEC §5).
+"""The backbone protocol shared by every backbone of the kit (``docs/design.md#backbones``).
 
     forward(inputs_embeds (B, L, D), attn_mask bool (L, L) or (B, L, L),
             position_ids (B, L) or (L,) = None, expert_ids (B, L) or (L,) = None,
             cache: KVCache | None = None, update_cache: bool = True) -> hidden (B, L, D)
 
-``attn_mask[b, i, j]`` is True iff position i may read position j (SPEC §2). With a
+``attn_mask[b, i, j]`` is True iff position i may read position j (``docs/design.md#conventions``). With a
 cache, the mask covers the keys ``[cached; new]``: shape ``(B, L_new, L_past + L_new)``.
 ``expert_ids`` route each token to an expert of a mixture-of-transformers (0 = reasoning,
 1 = action); backbones with one expert ignore it.

@@ -1,4 +1,5 @@
-"""``janus`` / ``janus-tiny``: the language model of Janus-Pro-1.5B as a kit backbone (SPEC §5).
+"""``janus`` / ``janus-tiny``: the language model of Janus-Pro-1.5B as a kit backbone
+(``docs/design.md#backbones``).
 
 ``JanusForConditionalGeneration`` (transformers 5.x) holds a SigLIP vision tower + aligner
 (understanding), a VQ-VAE with generation heads (image generation), a ``LlamaModel``
@@ -41,12 +42,14 @@ import json
 import os
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")   # the kit never reaches the network (SPEC §8)
+# the kit never reaches the network (docs/design.md#what-counts-as-working)
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
 from torch import Tensor, nn  # noqa: E402
 from transformers import DynamicCache, JanusConfig, JanusForConditionalGeneration  # noqa: E402
 
+from ..mot import n_experts as mot_experts  # noqa: E402
 from .base import BackboneError, KVCache, check_expert_ids, check_inputs  # noqa: E402
 from .mot_janus import mot_forward  # noqa: E402
 
@@ -296,7 +299,7 @@ def build_janus_backbone(cfg, attn_implementation: str = "sdpa",
     """
     if attn_implementation not in MASKABLE:
         raise BackboneError(f"attn_implementation must be one of {MASKABLE}, got {attn_implementation!r}")
-    n_experts = 2 if cfg.mot else 1
+    n_experts = mot_experts(cfg)
     if cfg.backbone == "janus-tiny":
         jcfg = tiny_janus_config(cfg.hidden_size, cfg.num_layers, cfg.num_heads,
                                  cfg.max_positions, cfg.vocab_size)

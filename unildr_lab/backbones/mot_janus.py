@@ -1,4 +1,5 @@
-"""Mixture of transformers over Llama decoder layers (the paper's VLA backbone, SPEC §5).
+"""Mixture of transformers over Llama decoder layers (the paper's VLA backbone,
+:mod:`unildr_lab.mot`; ``docs/design.md#backbones``).
 
 Two experts, 0 = reasoning and 1 = action, each with its own weights in every layer (input
 norm, q/k/v/o projections, post-attention norm, MLP) and its own final norm. Attention is

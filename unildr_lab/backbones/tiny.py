@@ -1,10 +1,11 @@
-"""``tiny``: a small pre-norm transformer of the kit's own (SPEC §5), read top-down.
+"""``tiny``: a small pre-norm transformer of the kit's own (``docs/design.md#backbones``),
+read top-down.
 
 RMSNorm -> attention with rotary positions (RoPE) over an explicit boolean mask ->
 RMSNorm -> SwiGLU MLP, ``num_layers`` times, then a final RMSNorm. With
 ``n_experts = 2`` every layer holds two sets of weights (reasoning and action
 expert) and tokens are routed by ``expert_ids``; attention is computed over all
-tokens together: the mixture-of-transformers of the paper's VLA backbone.
+tokens together: the mixture of transformers of the paper's VLA backbone (:mod:`unildr_lab.mot`).
 """
 
 from __future__ import annotations
@@ -101,7 +102,7 @@ class _Permute(torch.autograd.Function):
     """``x[perm]`` for a permutation ``perm`` of the rows of x (N, C), with ``inv = argsort(perm)``.
     Its gradient is the inverse gather ``grad[inv]``: the same values as autograd's index
     backward (each row's gradient lands in exactly one row), without that backward's
-    zero-filled (N, C) buffer and accumulating scatter, which cost ~10 % of a MoT step on CPU."""
+    zero-filled (N, C) buffer and accumulating scatter (a sizeable part of a MoT step on CPU)."""
 
     @staticmethod
     def forward(ctx, x: Tensor, perm: Tensor, inv: Tensor) -> Tensor:
