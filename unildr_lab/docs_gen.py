@@ -83,7 +83,7 @@ def headline_table(results: dict) -> str:
         out += [f"**{task}**: the method (`unildr`) reaches {metric} {_cell(base)} "
                 f"(mean ± std over {base['seeds'] if base else 0} training seeds, "
                 f"n = {', '.join(map(str, n))} held-out examples each).", "",
-                f"| analysis | compared with | its {metric} | method − it | verdict |",
+                f"| analysis | compared with | its {metric} | method − it | toy vs the paper |",
                 "|---|---|---|---|---|"]
         for name in meta["plan"]["analyses"]:
             spec = ANALYSES[name]
