@@ -8,13 +8,16 @@ from __future__ import annotations
 import os
 import socket
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
+from .backbones import janus_run
+from .backbones.janus_run import backbone_fields
 from .checkpoint import CheckpointError, load_model, write_json
 from .config import UniLaDiRConfig
 from .model import UniLaDiR
 from .tasks import get_task
+from .tasks.base import ConfiguresForModel, Task
 from .train import TrainConfig, Trainer
 from .variants import get_variant
 
@@ -49,16 +52,6 @@ def stage_switch(total_steps: int):
     return on_step
 
 
-def backbone_fields(backbone: str, janus_path: str | None) -> dict:
-    """Config fields a backbone fixes: for real Janus weights, the checkpoint's own sizes."""
-    if backbone != "janus":
-        return {}
-    if not janus_path:
-        raise ValueError("--backbone janus needs --janus-path: a local Janus-Pro checkpoint folder")
-    from .backbones.janus import janus_checkpoint_fields
-    return {"janus_path": str(janus_path), **janus_checkpoint_fields(janus_path)}
-
-
 def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int | None = None,
           backbone: str = "tiny", resume: bool = False, progress: bool = True,
           eval_n: int = 0, stop_at: int | None = None, task=None, janus_path: str | None = None,
@@ -68,9 +61,8 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     ``model_overrides`` replaces fields of the task's model preset (e.g. a smaller width in
     tests); ``train_overrides`` fields of its :class:`TrainConfig` preset; ``on_eval(trainer)``
     is called after each periodic evaluation. On a Janus backbone the words' embedding and
-    LM-head rows start from Janus's (:mod:`.backbones.janus_text`), and a task that takes an
-    image encoder gets the backbone's SigLIP tower (:mod:`.backbones.janus_images`; this
-    changes the ``task`` object passed in).
+    LM-head rows start from Janus's, and a task that takes an image encoder gets the backbone's
+    SigLIP tower (:mod:`.backbones.janus_run`; this changes the ``task`` object passed in).
 
     ``procs > 1`` trains data parallel in that many local processes of one thread each
     (:mod:`.distributed`: gloo on 127.0.0.1, each process takes every ``procs``-th example of
@@ -89,21 +81,16 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     env = init_distributed()
 
     task = task or get_task(task_name)
+    if not isinstance(task, Task):
+        raise TypeError(f"{type(task).__name__} is not a task: see unildr_lab.tasks.base.Task")
     torch.manual_seed(seed)                          # the initial weights depend on the seed
     cfg = model_config(task, variant, backbone, **{**(model_overrides or {}),
                                                    **backbone_fields(backbone, janus_path)})
-    if hasattr(task, "for_config"):     # e.g. tabletop: `direct` reads x at decision time
+    if isinstance(task, ConfiguresForModel):   # e.g. tabletop: `direct` reads x at decision time
         task = task.for_config(cfg)
-    janus = backbone in ("janus", "janus-tiny")
-    if janus and hasattr(task, "use_image_encoder"):   # images as SigLIP tokens of width D
-        cfg = replace(cfg, feature_dims={**cfg.feature_dims, "image": cfg.hidden_size})
+    cfg = janus_run.config_for_task(cfg, task)     # on Janus: images as SigLIP tokens of width D
     model = UniLaDiR(cfg)
-    if janus:
-        from .backbones.janus_images import attach_janus_images
-        from .backbones.janus_text import init_text_from_janus, janus_token_ids
-        attach_janus_images(task, model)               # note: changes the task object passed in
-        if not resume:                                 # the words as Janus knows them
-            init_text_from_janus(model, task.vocab, janus_token_ids(model, task.vocab, cfg.janus_path))
+    janus_run.prepare(task, model, fresh=not resume)   # on Janus: SigLIP images, Janus's words
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
     eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None
@@ -190,7 +177,5 @@ def load_run(folder: Path):
         task = get_task(cfg_json["task"], **cfg_json.get("task_config", {}))
     except TypeError as err:            # a task_config field this version does not know
         raise CheckpointError(f"{where}: task_config does not fit task {cfg_json['task']!r}: {err}") from None
-    if model.cfg.backbone in ("janus", "janus-tiny"):
-        from .backbones.janus_images import attach_janus_images
-        attach_janus_images(task, model)                # the images as the run saw them
+    janus_run.prepare(task, model, fresh=False)         # the images as the run saw them
     return model, task, cfg_json

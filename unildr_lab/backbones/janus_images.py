@@ -35,6 +35,7 @@ import numpy as np
 from torch import Tensor
 
 from ..memo import PixelMemo
+from ..tasks.base import TakesImageEncoder
 from .base import BackboneError
 
 MEMO_LIMIT = 50_000            # memoised outputs kept at most (a pure function of the pixels)
@@ -180,7 +181,7 @@ class SiglipImageEncoder:
 def attach_janus_images(task, model) -> bool:
     """Give ``task`` the SigLIP encoder of ``model``'s Janus backbone if the task takes one;
     returns whether it did."""
-    if not hasattr(task, "use_image_encoder") or not hasattr(model.backbone, "image_encoder"):
+    if not isinstance(task, TakesImageEncoder) or not hasattr(model.backbone, "image_encoder"):
         return False
     task.use_image_encoder(SiglipImageEncoder(model.backbone.image_encoder, model.cfg.hidden_size))
     return True
