@@ -11,7 +11,8 @@ module                   holds
 ``trajectories``         flow ODE paths of a block's tokens per solver and step count (03)
 ``explorers``            ipywidgets explorers over plain view functions (02, 03, 00/04)
 ``scene_viser``          viser scenes: tabletop, latent polylines, self-contained HTML (05)
-``rollout_rerun``        rerun recordings of rollouts and training curves (04, 05)
+``rollout_rerun``        rerun recordings (rollouts, training curves); inline viewer (04, 05)
+``inline``               widgets with a static PNG for exported pages
 =======================  =====================================================================
 """
 
@@ -35,10 +36,14 @@ _WHERE = {
     "mask_explorer": "explorers", "intervention_explorer": "explorers", "ode_explorer": "explorers",
     # scene_viser
     "SceneHandles": "scene_viser", "PathHandles": "scene_viser", "add_scene": "scene_viser",
-    "add_latent_paths": "scene_viser", "serving": "scene_viser", "start_server": "scene_viser",
+    "frame": "scene_viser", "add_latent_paths": "scene_viser", "serving": "scene_viser",
+    "start_server": "scene_viser",
     "scene_html": "scene_viser", "export_html": "scene_viser", "show_inline": "scene_viser",
     # rollout_rerun
     "rollout_to_rrd": "rollout_rerun", "metrics_to_rrd": "rollout_rerun",
+    "show_rrd": "rollout_rerun", "viewer_command": "rollout_rerun",
+    # inline: widgets with a static image for exported pages
+    "display_with_fallback": "inline", "figure_png": "inline", "fallback_bundle": "inline",
 }
 
 __all__ = sorted(_WHERE)

@@ -140,3 +140,45 @@ def metrics_to_rrd(metrics, path, application_id: str = "unildr_lab.training",
                 for name, v in _scalars(row):
                     rec.log(f"{group}/{name}", rr.Scalars(v))
     return Path(path)
+
+
+# --- the recording in the notebook ----------------------------------------------------------
+def viewer_command(path) -> str:
+    """The shell command that opens ``path`` in the standalone viewer: the ``rerun`` executable
+    installed beside this Python (``.venv/bin/rerun``; often not on PATH) and an absolute path."""
+    import shutil
+    import sys
+
+    exe = Path(sys.executable).parent / "rerun"
+    exe = str(exe) if exe.exists() else (shutil.which("rerun") or f"{sys.executable} -m rerun")
+    return f"{exe} {Path(path).resolve()}"
+
+
+def show_rrd(path, width: int | str = "auto", height: int | str = 480, fallback=None):
+    """Show the recording at ``path`` inline with rerun's own notebook viewer (the
+    ``rerun-notebook`` widget, the same version as ``rerun-sdk``), with ``fallback`` (a
+    matplotlib figure or PNG bytes) as the static image of exported pages. Prints the command
+    for the standalone viewer. Returns the viewer (None outside IPython or without
+    ``rerun-notebook``)."""
+    print("standalone viewer:", viewer_command(path))
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return None
+    if get_ipython() is None:
+        return None
+    try:
+        from rerun.notebook import Viewer
+        viewer = Viewer(width=width, height=height, use_global_recording=False)
+    except Exception as err:     # rerun-notebook missing or incompatible: say so, keep going
+        print(f"(no inline viewer: {err})")
+        return None
+    widget = viewer._viewer                            # the rerun_notebook anywidget
+    if fallback is not None:
+        from .inline import display_with_fallback
+        display_with_fallback(widget, fallback, text=f"rerun viewer: {Path(path).name}")
+    else:
+        from IPython.display import display
+        display(widget)
+    widget.send_rrd(Path(path).read_bytes())           # queued until the viewer says it is ready
+    return viewer

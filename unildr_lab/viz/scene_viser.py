@@ -7,6 +7,7 @@ that stops it again::
 
     with serving() as server:
         handles = add_scene(server, scene, point_cloud(scene), trajectory=path_xyz)
+        frame(server, point_cloud(scene))             # the camera on the table at load
         print(f"open http://127.0.0.1:{server.get_port()}")
         export_html(server, "figures/scene.html")     # self-contained, opens without a server
         show_inline(server)                           # in a notebook: the scene in an iframe
@@ -109,6 +110,29 @@ def add_scene(server_or_scene, scene: Scene, cloud: np.ndarray, trajectory: np.n
                                                  axes_length=axes_length / 2,
                                                  axes_radius=axes_length / 30)
     return handles
+
+
+def frame(server, points: np.ndarray, direction=(0.5, -1.0, 1.1), margin: float = 0.8,
+          fov_deg: float = 50.0) -> tuple[np.ndarray, np.ndarray]:
+    """Set the initial camera so that ``points`` (N, >= 3; e.g. the table's cloud) fill the view:
+    look at the centre of their bounding box from ``direction`` (z up), at the distance where
+    the bounding sphere fits the field of view, times ``margin`` (below 1: a flat table needs
+    less than its bounding sphere). Exported HTML keeps it (the
+    camera messages are part of viser's scene serialisation). Returns (position, look_at)."""
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    lo, hi = xyz.min(0), xyz.max(0)
+    centre = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    dist = margin * radius / np.sin(np.radians(fov_deg) / 2)
+    position = centre + dist * d
+    cam = server.initial_camera
+    cam.fov = float(np.radians(fov_deg))
+    cam.up = (0.0, 0.0, 1.0)
+    cam.look_at = tuple(centre)
+    cam.position = tuple(position)
+    return position, centre
 
 
 # --- latent trajectories as polylines -------------------------------------------------------
