@@ -130,13 +130,14 @@ def test_every_notebook_has_its_tasks_listed():
 def test_checker_catches_contradictions(context):
     """The contradictions issue 23 found, stated in a notebook: each one is reported."""
     q = min(context["fields"]["pointer-chase"]["n_query"]) + 3
-    md = [f"No tabletop checkpoint is shipped. Blocks of Q = {q} tokens, d_latent = 999; a 7 x 7 grid by default;"
-          " see SPEC §3.2 and [x](../docs/design.md#no-such-section)."]
+    md = [f"No tabletop checkpoint is shipped. Blocks of Q = {q} tokens, d_latent = 999;",
+          "a 7 x 7 grid by default; see SPEC §3.2 and [x](../docs/design.md#no-such-section)."]
     code = ['for i, s in enumerate(ex.steps):\n    print(f"s_{i}")', 'FIG = Path("../figures")']
     if not context["shipped_"].get("tabletop"):
         pytest.skip("no tabletop checkpoint shipped: the first claim would be true")
     found = problems("fake.ipynb", md, code, ["pointer-chase"], **context)
-    for what in ("ships", "Q = ", "d_latent = 999", "7 x 7", "SPEC", "no-such-section", "from 0", "figures/nb"):
+    expected = ("ships", "Q = ", "d_latent = 999", "7 x 7", "SPEC", "no-such-section", "from 0", "figures/nb")
+    for what in expected:
         assert any(what in f for f in found), (what, found)
 
 
