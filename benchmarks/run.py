@@ -163,6 +163,11 @@ def main(argv: list[str] | None = None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"\nwrote {out}", file=sys.stderr)
+    if out.resolve() == (ROOT / "figures" / "benchmarks.json").resolve():
+        from unildr_lab import docs_gen
+
+        for path in docs_gen.write():           # docs/benchmarks.md's generated tables
+            print(f"updated {path}", file=sys.stderr)
     return res
 
 
