@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 from unildr_lab import UniLaDiR, UniLaDiRConfig
 from unildr_lab.chain import Example, Piece, Step
-from unildr_lab.distributed import DistEnv, DistributedTrainer, ExampleNoise, init_distributed, shard
+from unildr_lab.distributed import DistEnv, DistributedTrainer, init_distributed, shard
 from unildr_lab.train import TrainConfig, Trainer
 
 CFG = dict(hidden_size=32, num_layers=2, num_heads=4, d_latent=16, vocab_size=24,
@@ -104,32 +104,46 @@ def test_one_process_without_example_noise_is_the_plain_trainer():
 
 def test_example_noise_does_not_depend_on_the_split():
     torch.manual_seed(0)
-    model = UniLaDiR(UniLaDiRConfig(**CFG))
-    noise = ExampleNoise(model.generator)
+    gen = UniLaDiR(UniLaDiRConfig(**CFG)).generator
     z = torch.randn(4, 4, 16)
-    noise.seeds = [11, 12, 13, 14]
-    whole = noise.training_inputs(z)
-    noise.seeds = [12, 14]
-    part = noise.training_inputs(z[[1, 3]])
+    whole = gen.training_inputs(z, seeds=[11, 12, 13, 14])
+    part = gen.training_inputs(z[[1, 3]], seeds=[12, 14])
     assert torch.equal(part.z_in, whole.z_in[[1, 3]]) and torch.equal(part.t, whole.t[[1, 3]])
-    noise.seeds = [1]
     with pytest.raises(ValueError, match="1 noise seeds for 4 thought blocks"):
-        noise.training_inputs(z)
+        gen.training_inputs(z, seeds=[1])
+
+
+def test_the_trainer_passes_the_model_per_block_seeds_only_around_its_losses():
+    from unildr_lab.distributed import block_seeds
+    torch.manual_seed(0)
+    model = UniLaDiR(UniLaDiRConfig(**CFG))
+    seen = []
+
+    def recording(m, batch, step):
+        seen.append(m.noise_seeds)
+        return m.loss(batch)
+
+    DistributedTrainer(model, TrainConfig(**{**TRAIN, "steps": 2}), global_batch, recording,
+                       env=DistEnv()).fit()
+    assert seen == [block_seeds(TRAIN["seed"], s, list(range(GLOBAL_BATCH)), global_batch(s)) for s in (0, 1)]
+    assert model.noise_seeds is None                                 # a later loss draws as usual
+    l2 = UniLaDiR(UniLaDiRConfig(**{**CFG, "generator": "l2"})).generator
+    z = torch.randn(2, 4, 16)                                        # l2 draws nothing: seeds unused
+    assert torch.equal(l2.training_inputs(z, seeds=[1, 2]).target, l2.training_inputs(z).target)
 
 
 def test_example_noise_with_diffusion_samples_keeps_the_first_draw_and_the_split():
     """M draws per block, copy-major: draw 0 is the single-sample draw, and a shard gets the
     same draws of its blocks as the whole batch."""
     torch.manual_seed(0)
-    noise = ExampleNoise(UniLaDiR(UniLaDiRConfig(**CFG)).generator)
+    gen = UniLaDiR(UniLaDiRConfig(**CFG)).generator
     z = torch.randn(4, 4, 16)
-    noise.seeds = [11, 12, 13, 14]
-    one, three = noise.training_inputs(z), noise.training_inputs(z, 3)
+    seeds = [11, 12, 13, 14]
+    one, three = gen.training_inputs(z, seeds=seeds), gen.training_inputs(z, 3, seeds)
     assert three.z_in.shape == (12, 4, 16) and three.t.shape == (12,)
     assert torch.equal(three.z_in[:4], one.z_in) and torch.equal(three.t[:4], one.t)
     assert not torch.equal(three.t[4:8], one.t)                      # later draws are new ones
-    noise.seeds = [12, 14]
-    part = noise.training_inputs(z[[1, 3]], 3)
+    part = gen.training_inputs(z[[1, 3]], 3, [12, 14])
     rows = [1, 3, 5, 7, 9, 11]
     assert torch.equal(part.z_in, three.z_in[rows]) and torch.equal(part.t, three.t[rows])
     torch.testing.assert_close(part.target, three.target[rows])

@@ -1,4 +1,4 @@
-"""Data-parallel training for the kit's :class:`~unildr_lab.train.Trainer` (SPEC §7).
+"""Data-parallel training for the kit's :class:`~unildr_lab.train.Trainer` (``docs/design.md#commands``).
 
     torchrun --standalone --nproc_per_node 2 -m unildr_lab.distributed \
         --task pointer-chase --variant unildr --steps 800 --out runs/dp2
@@ -15,11 +15,17 @@ during ``backward``; only rank 0 writes checkpoints, every rank reads them on ``
 global loss when every shard holds the same number of examples *and tokens* (e.g. examples
 of one shape); otherwise data parallelism weighs shards equally, as usual. The noise of the
 flow objective (``eps_i``, ``t_i`` of each block, paper Eq. 4) is drawn by the model from
-torch's global RNG, so it would depend on how the batch is split: :class:`ExampleNoise` draws
-it instead from a seed of ``(seed, step, global example index, block)``, the same whatever the
-split and on resume. With it, N processes give the parameters of one process on the same
-global batch up to float summation order (tests/test_distributed.py). Not covered: the noise
-of the flow-matching *action* head (``UniLaDiR._continuation``), still global-RNG.
+torch's global RNG, so it would depend on how the batch is split: around each loss the trainer
+passes the model a noise source instead, one seed per block of ``(seed, step, global example
+index, block)`` (:func:`block_seeds`, ``UniLaDiR.noise_seeds``, drawn by
+:func:`unildr_lab.generators.seeded_noise`), the same whatever the split and on resume. With it,
+N processes give the parameters of one process on the same global batch up to float summation
+order (tests/test_distributed.py). Not covered: the noise of the flow-matching *action* head
+(:mod:`unildr_lab.action_head`), still global-RNG.
+
+This module is the library part; :func:`unildr_lab.runs.train` uses it (one rank of a launch
+when ``WORLD_SIZE`` is set), and it never imports :mod:`unildr_lab.runs` itself: the command
+below gets ``runs.train`` passed in.
 
 **DeepSpeed ZeRO-1 (GPU, Janus size) through accelerate.** ZeRO-1 shards the AdamW moments
 over the GPUs (the 1.5 B model's fp32 moments alone are 12 GB). DeepSpeed owns backward and
@@ -50,10 +56,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from . import flow
-from .generators import NoisyBlocks
-from .model import LossTerms
+from .model import LossTerms, UniLaDiR
 from .numerics import at_least_f32
+from .tasks import TOYS
 from .train import Trainer
 
 
@@ -90,45 +95,9 @@ def shard(batch: list, rank: int, world_size: int) -> list:
     return batch[rank::world_size]
 
 
-class ExampleNoise:
-    """The model's latent generator, with the flow noise drawn per example (see module doc).
-
-    Before each loss the trainer sets ``seeds``: one int per thought block of the shard, in the
-    order the model concatenates them (examples in order, blocks 1..K_b). Block i then gets
-    ``eps_i ~ N(0, I)`` and ``t_i ~ U[0, 1]`` from ``torch.Generator().manual_seed(seeds[i])``.
-    Regression generators (l2, cosine) draw nothing and are passed through.
-    """
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.seeds: list[int] | None = None
-
-    def __getattr__(self, name):                    # name, loss, sample, trajectory_length
-        if name == "inner":                         # not set yet (copy/pickle): no recursion
-            raise AttributeError(name)
-        return getattr(self.inner, name)
-
-    def training_inputs(self, z_star: torch.Tensor, samples: int = 1) -> NoisyBlocks:
-        if self.inner.name != "flow" or self.seeds is None:
-            return self.inner.training_inputs(z_star, samples)
-        z = z_star.detach()                                                        # sg(z*)  (N, Q, d)
-        if len(self.seeds) != z.shape[0]:
-            raise ValueError(f"{len(self.seeds)} noise seeds for {z.shape[0]} thought blocks")
-        eps = [[] for _ in range(samples)]
-        t = [[] for _ in range(samples)]
-        for s in self.seeds:                # block n's M draws come from its own seed, in turn
-            g = torch.Generator().manual_seed(s)
-            for m in range(samples):
-                eps[m].append(torch.randn(z.shape[1:], generator=g))
-                t[m].append(torch.rand((), generator=g))
-        eps = torch.stack([e for copy in eps for e in copy]).to(z)                 # (M * N, Q, d)
-        t = torch.stack([u for copy in t for u in copy]).to(z)                     # (M * N,)
-        z = z.repeat(samples, *([1] * (z.dim() - 1)))                             # copy-major
-        return NoisyBlocks(flow.interpolate(eps, z, t), t, flow.velocity_target(eps, z))
-
-
 def block_seeds(seed: int, step: int, indices: list[int], examples: list) -> list[int]:
-    """One seed per thought block of ``examples`` (global batch positions ``indices``)."""
+    """One seed per thought block of ``examples`` (global batch positions ``indices``), in the
+    order the model concatenates the blocks (examples in order, blocks 1..K_b)."""
     return [((seed * 1_000_003 + step) * 100_003 + i) * 1_009 + k
             for i, ex in zip(indices, examples, strict=True) for k in range(ex.n_steps)]
 
@@ -168,9 +137,7 @@ class DistributedTrainer(Trainer):
         cfg = replace(cfg, progress=cfg.progress and self.env.is_main)
         super().__init__(model, cfg, self._shard, self._sharded_loss, out, eval_fn,
                          extra_config, on_step, on_eval)
-        self.noise = None
-        if example_noise and hasattr(model, "generator"):
-            self.noise = model.generator = ExampleNoise(getattr(model.generator, "inner", model.generator))
+        self.example_noise = example_noise and isinstance(model, UniLaDiR)
         self.ddp = None
         if self.env.world_size > 1:
             # find_unused_parameters: which heads and placeholders a batch uses depends on its
@@ -186,16 +153,16 @@ class DistributedTrainer(Trainer):
 
     def _sharded_loss(self, model, batch, step):
         idx, examples = batch
-        if self.noise is not None:
-            self.noise.seeds = block_seeds(self.cfg.seed, step, idx, examples)
+        if self.example_noise:
+            self.model.noise_seeds = block_seeds(self.cfg.seed, step, idx, examples)
         try:
             if self.ddp is None:
                 return self._loss_fn(model, examples, step)
             t = self.ddp(self._loss_fn, examples, step)
             return _AllReducedTerms(t.cont, t.out, t.stop, t.diff, t.total)
         finally:
-            if self.noise is not None:
-                self.noise.seeds = None     # a loss outside the trainer draws as usual
+            if self.example_noise:
+                self.model.noise_seeds = None   # a loss outside the trainer draws as usual
 
     def save(self) -> None:
         if self.env.is_main:
@@ -210,23 +177,13 @@ class DistributedTrainer(Trainer):
 
 # --- the command ---------------------------------------------------------------------------------
 
-def train_distributed(task_name: str, variant: str, seed: int, out, steps: int | None = None,
-                      backbone: str = "tiny", resume: bool = False, progress: bool = True,
-                      **train_overrides):
-    """:func:`unildr_lab.runs.train` as one rank of this launch (it reads the launch from the
-    environment: a :class:`DistributedTrainer` when ``WORLD_SIZE > 1``)."""
-    from .runs import train
-
-    model = train(task_name, variant, seed, out, steps, backbone, resume, progress, **train_overrides)
-    if dist.is_initialized():
-        dist.destroy_process_group()
-    return model
-
-
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, train=None) -> int:
+    """The command: :func:`unildr_lab.runs.train` as one rank of this launch (it reads the launch
+    from the environment: a :class:`DistributedTrainer` when ``WORLD_SIZE > 1``). ``train`` is
+    ``runs.train``, passed in (see the module doc)."""
     p = argparse.ArgumentParser(prog="python -m unildr_lab.distributed",
                                 description="data-parallel training (run under torchrun)")
-    p.add_argument("--task", default="pointer-chase", choices=("pointer-chase", "tabletop"))
+    p.add_argument("--task", default="pointer-chase", choices=TOYS)
     p.add_argument("--variant", default="unildr")
     p.add_argument("--backbone", default="tiny", choices=("tiny", "janus-tiny"))
     p.add_argument("--seed", type=int, default=0)
@@ -235,12 +192,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--resume", action="store_true")
     args = p.parse_args(argv)
+    if train is None:
+        raise ValueError("distributed.main needs train=unildr_lab.runs.train")
     torch.set_num_threads(max(1, torch.get_num_threads() // int(os.environ.get("WORLD_SIZE", "1"))))
     extra = {"batch_size": args.batch_size} if args.batch_size else {}
-    train_distributed(args.task, args.variant, args.seed, args.out, args.steps, args.backbone,
-                      args.resume, **extra)
+    train(args.task, args.variant, args.seed, args.out, args.steps, args.backbone, args.resume, **extra)
+    if dist.is_initialized():
+        dist.destroy_process_group()
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # the command only: run as a script this module is `__main__`, and unildr_lab.runs imports
+    # the library module unildr_lab.distributed, never this one
+    from unildr_lab.runs import train as _train
+    raise SystemExit(main(train=_train))

@@ -75,15 +75,30 @@ class FlowGenerator:
     def trajectory_length(self, steps: int) -> int:
         return steps + 1
 
-    def training_inputs(self, z_star: Tensor, samples: int = 1) -> NoisyBlocks:
+    def training_inputs(self, z_star: Tensor, samples: int = 1,
+                        seeds: list[int] | None = None) -> NoisyBlocks:
         """Noisy blocks of ``z_star`` (N, Q, d); ``samples = M``: M independent draws of every
-        block, copy-major (row m * N + n is draw m of block n), (M * N, Q, d)."""
+        block, copy-major (row m * N + n is draw m of block n), (M * N, Q, d).
+
+        The noise source: torch's global RNG, or with ``seeds`` (one int per block) block n's
+        draws from its own ``torch.Generator().manual_seed(seeds[n])`` (:func:`seeded_noise`)."""
+        if seeds is not None:
+            return self._seeded_inputs(z_star, samples, seeds)
         z_star = z_star.detach()                                          # sg(z*)
         if samples > 1:
             z_star = z_star.repeat(samples, *([1] * (z_star.dim() - 1)))
         eps = torch.randn_like(z_star)                                    # eps_i ~ N(0, I)
         t = torch.rand(z_star.shape[0], device=z_star.device, dtype=z_star.dtype)  # t_i ~ U[0,1]
         return NoisyBlocks(flow.interpolate(eps, z_star, t), t, flow.velocity_target(eps, z_star))
+
+    def _seeded_inputs(self, z_star: Tensor, samples: int, seeds: list[int]) -> NoisyBlocks:
+        z = z_star.detach()                                                        # sg(z*)  (N, Q, d)
+        if len(seeds) != z.shape[0]:
+            raise ValueError(f"{len(seeds)} noise seeds for {z.shape[0]} thought blocks")
+        eps, t = seeded_noise(seeds, z.shape[1:], samples)
+        eps, t = eps.to(z), t.to(z)                                                # (M * N, Q, d), (M * N,)
+        z = z.repeat(samples, *([1] * (z.dim() - 1)))                             # copy-major
+        return NoisyBlocks(flow.interpolate(eps, z, t), t, flow.velocity_target(eps, z))
 
     def loss(self, pred: Tensor, nb: NoisyBlocks) -> Tensor:
         if self.prediction == "velocity":
@@ -108,6 +123,21 @@ class FlowGenerator:
         return flow.integrate(velocity, noise, steps, method, return_trajectory)
 
 
+def seeded_noise(seeds: list[int], shape, samples: int = 1) -> tuple[Tensor, Tensor]:
+    """Flow noise drawn per block, the same however the blocks are split over processes or
+    resumed (:mod:`.distributed`): block n's ``samples`` draws of ``eps ~ N(0, I)`` (``shape``)
+    and ``t ~ U[0, 1]`` come in turn from ``torch.Generator().manual_seed(seeds[n])``.
+    Returns eps (M * N, *shape) and t (M * N,), copy-major like :meth:`FlowGenerator.training_inputs`."""
+    eps = [[] for _ in range(samples)]
+    t = [[] for _ in range(samples)]
+    for s in seeds:                     # block n's M draws come from its own seed, in turn
+        g = torch.Generator().manual_seed(s)
+        for m in range(samples):
+            eps[m].append(torch.randn(shape, generator=g))
+            t[m].append(torch.rand((), generator=g))
+    return torch.stack([e for copy in eps for e in copy]), torch.stack([u for copy in t for u in copy])
+
+
 class RegressionGenerator:
     def __init__(self, name: str):
         if name not in ("l2", "cosine"):
@@ -117,7 +147,9 @@ class RegressionGenerator:
     def trajectory_length(self, steps: int) -> int:
         return 2          # the fixed input, then the one-shot prediction
 
-    def training_inputs(self, z_star: Tensor, samples: int = 1) -> NoisyBlocks:
+    def training_inputs(self, z_star: Tensor, samples: int = 1,
+                        seeds: list[int] | None = None) -> NoisyBlocks:
+        """The fixed inputs and the clean targets; nothing is drawn, so ``seeds`` go unused."""
         if samples != 1:   # nothing is drawn: every copy would be the same
             raise ValueError(f"the {self.name} generator draws no noise: diffusion samples must be 1, "
                              f"got {samples}")

@@ -65,6 +65,10 @@ class UniLaDiR(nn.Module):
         self.embed = Embedder(cfg)
         self.heads = Heads(cfg)
         self.generator = make_generator(cfg.generator, cfg.flow_prediction)
+        # the diffusion pass's noise source: None = torch's global RNG; a list = one seed per
+        # thought block of the batch (examples in order, blocks 1..K_b), which the data-parallel
+        # trainer sets around each loss (:mod:`.distributed`, :func:`.generators.seeded_noise`)
+        self.noise_seeds: list[int] | None = None
         self.action_flow = ActionHead(cfg.action_prediction)   # always flow matching (.action_head)
         self.encoder = (LatentEncoder(cfg, self.backbone, self.embed.features)
                         if cfg.reasoning else None)
@@ -165,7 +169,7 @@ class UniLaDiR(nn.Module):
         M = cfg.diffusion_samples
         z_all = torch.cat([z for z in z_star if z.shape[0]])                 # (N, Q, d)
         N = z_all.shape[0]
-        nb = self.generator.training_inputs(z_all, M)                        # sg(z*) inside
+        nb = self.generator.training_inputs(z_all, M, self.noise_seeds)      # sg(z*) inside
         noisy = self.embed.block(nb.z_in, "noisy", nb.t)                     # (M * N, Q, D)
         clean = self.embed.block(z_all.detach(), "clean")                    # (N, Q, D)
         layouts = [diffusion_mask(x.shape[0], cfg.n_query, K, M) for x, K in zip(xs, Ks, strict=True)]

@@ -15,6 +15,7 @@ from .backbones import janus_run
 from .backbones.janus_run import backbone_fields
 from .checkpoint import CheckpointError, load_model, write_json
 from .config import UniLaDiRConfig
+from .distributed import DistributedTrainer, init_distributed
 from .model import UniLaDiR
 from .tasks import get_task
 from .tasks.base import ConfiguresForModel, Task
@@ -77,7 +78,6 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
                                   backbone=backbone, resume=resume, progress=progress, eval_n=eval_n,
                                   stop_at=stop_at, task=task, janus_path=janus_path,
                                   model_overrides=model_overrides, on_eval=on_eval, **train_overrides))
-    from .distributed import DistributedTrainer, init_distributed
     env = init_distributed()
 
     task = task or get_task(task_name)

@@ -1,9 +1,14 @@
-"""Tasks of SPEC §4: the generated toys ``pointer-chase`` (VLM) and ``tabletop`` (VLA), and
-``zebra-cot`` (chains read from a local Zebra-CoT file)."""
+"""The kit's tasks (``docs/design.md#toy-tasks``): the generated toys ``pointer-chase`` (VLM)
+and ``tabletop`` (VLA), and ``zebra-cot`` (chains read from a local Zebra-CoT file).
+
+What a task object provides is the :class:`.base.Task` protocol. :data:`TASKS` and
+:data:`TOYS` are the one list of names the commands, variants and ``reproduce`` choose from.
+"""
 
 from __future__ import annotations
 
-TASKS = ("pointer-chase", "tabletop", "zebra-cot")
+TOYS = ("pointer-chase", "tabletop")          # generated here, no data needed
+TASKS = (*TOYS, "zebra-cot")
 
 
 def get_task(name: str, **kw):
