@@ -11,6 +11,7 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 
 from .chain import CONTINUOUS, MODALITIES
+from .flow import METHODS
 
 BACKBONES = ("tiny", "janus-tiny", "janus")
 ENCODINGS = ("unified", "separate")
@@ -19,7 +20,7 @@ GENERATORS = ("flow", "l2", "cosine")
 FLOW_PREDICTIONS = ("velocity", "clean")
 SCHEDULES = ("joint", "separate-stage")
 OUTPUTS = ("text", "action")
-ODE_METHODS = ("euler", "midpoint", "heun")
+ODE_METHODS = METHODS                 # the solvers of flow.integrate, defined there
 
 
 @dataclass

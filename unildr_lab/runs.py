@@ -17,6 +17,7 @@ from .checkpoint import CheckpointError, load_model, write_json
 from .config import UniLaDiRConfig
 from .distributed import DistributedTrainer, init_distributed
 from .model import UniLaDiR
+from .seeds import held_out_seed
 from .tasks import get_task
 from .tasks.base import ConfiguresForModel, Task
 from .train import TrainConfig, Trainer
@@ -25,19 +26,30 @@ from .variants import get_variant
 
 def model_config(task, variant: str, backbone: str = "tiny", **overrides) -> UniLaDiRConfig:
     """The config of ``variant`` on ``task``: the task's preset (shared by all its variants),
-    its vocabulary and feature widths, then the variant's fields, then ``overrides``.
-
-    A preset's ``diffusion_samples`` (noisy draws per block) is for the flow generator; the
-    ``l2`` / ``cosine`` variants draw no noise, so M copies would be M identical losses with the
-    same mean and gradient as one: they keep one (unless ``overrides`` say otherwise)."""
+    its vocabulary and feature widths, then the variant's fields, then the rule
+    :func:`one_draw_without_noise`, then ``overrides``."""
     v = get_variant(variant, task.name)
     base = dict(task.model_preset())
     base.update(vocab_size=len(task.vocab), feature_dims=task.feature_dims, backbone=backbone)
     base.update(v.overrides)
-    if base.get("generator", "flow") != "flow":
-        base["diffusion_samples"] = 1
+    base = one_draw_without_noise(base)
     base.update(overrides)
     return UniLaDiRConfig(**base)
+
+
+def one_draw_without_noise(fields: dict) -> dict:
+    """The rule :func:`model_config` applies to a variant's fields: a generator that draws no
+    noise keeps one diffusion draw per block.
+
+    A task preset's ``diffusion_samples`` (M noisy draws of every block per diffusion pass) is
+    chosen for the flow generator and shared by all the task's variants. The ``l2`` / ``cosine``
+    generators draw no noise, so M copies would be M identical losses with the mean and gradient
+    of one (and :class:`UniLaDiRConfig` refuses M > 1 for them): their configs get
+    ``diffusion_samples = 1``. Explicit ``overrides`` of :func:`model_config` come after the
+    rule. Returns a new dict; ``fields`` is left as it was."""
+    if fields.get("generator", "flow") != "flow":
+        return {**fields, "diffusion_samples": 1}
+    return dict(fields)
 
 
 def method_loss(model: UniLaDiR, batch, step: int, total_steps: int):
@@ -93,7 +105,8 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     janus_run.prepare(task, model, fresh=not resume)   # on Janus: SigLIP images, Janus's words
     tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
                           **({"steps": steps} if steps else {}), **train_overrides})
-    eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=10_000 + seed))) if eval_n else None
+    eval_seed = held_out_seed(seed)                  # never a training seed
+    eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=eval_seed))) if eval_n else None
     extra = {"task": task.name, "variant": variant, "seed": seed, "task_config": asdict(task.cfg)}
     kw = dict(batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
               loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
