@@ -25,7 +25,8 @@ def figure_png(fig, dpi: int = 90) -> bytes:
 
 def fallback_bundle(widget, png: bytes, text: str = "") -> dict:
     """The display bundle of ``widget`` with ``png`` (bytes) as its static alternative."""
-    bundle = dict(widget._repr_mimebundle_() or {})
+    rep = widget._repr_mimebundle_() or {}
+    bundle = dict(rep[0] if isinstance(rep, tuple) else rep)      # (data, metadata) or data
     bundle["image/png"] = base64.b64encode(png).decode("ascii")
     bundle["text/plain"] = text or bundle.get("text/plain", repr(widget))
     return bundle

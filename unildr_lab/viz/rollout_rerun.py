@@ -21,8 +21,11 @@ Entities, on the sequence time line ``"step"`` (t = 0 .. T; actions exist for t 
 line ``"step"``, and its ``evals`` as ``eval/<key>`` (nested dicts flattened:
 ``eval/by_hops/3``); the run's other top-level fields go to the static text ``run``.
 
-Open a file with ``rerun path.rrd``. Both are written atomically (temporary file +
-``os.replace``), so a reader never sees half a recording.
+Open a file with ``.venv/bin/rerun path.rrd`` (:func:`viewer_command` prints the exact
+command), or inline in JupyterLab with :func:`show_rrd` (rerun's own ``rerun-notebook`` viewer,
+its assets served by the kernel on localhost: ``RERUN_NOTEBOOK_ASSET=serve-local``).
+Both files are written atomically (temporary file + ``os.replace``), so a reader never sees
+half a recording.
 """
 
 from __future__ import annotations
@@ -35,7 +38,12 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-import rerun as rr
+
+# rerun-notebook loads its viewer (widget.js + wasm) from app.rerun.io unless told otherwise;
+# the kit reaches no network, so the kernel serves the installed copy on localhost instead.
+os.environ.setdefault("RERUN_NOTEBOOK_ASSET", "serve-local")
+
+import rerun as rr  # noqa: E402
 
 from ..tasks.tabletop.observe import point_cloud, render, robot_state
 
