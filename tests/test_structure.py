@@ -17,11 +17,7 @@ LONG_OK = {
     "unildr_lab.datasets.zebra_cot": "the Zebra-CoT loader: one reader of one file layout",
 }
 # import circles still to remove, each with where it comes from (owners: remove, then delete here)
-KNOWN_CIRCLES = {
-    frozenset({"unildr_lab.docs_gen", "unildr_lab.reproduce"}):
-        "reproduce.report imports docs_gen lazily to regenerate the docs' tables, and docs_gen "
-        "imports reproduce's ANALYSES / summarise: the call could move to the caller of both",
-}
+KNOWN_CIRCLES: dict[frozenset, str] = {}
 # paper concept -> the module named after it, and a phrase its docstring must hold
 CONCEPTS = {
     "flow matching": ("unildr_lab.flow", "flow matching"),

@@ -78,6 +78,16 @@ def _cmd_variants(args) -> int:
     return 0
 
 
+def _regenerate_docs(out: Path) -> None:
+    """After ``reproduce`` wrote the repository's own ``figures/``: the README's and
+    ``docs/``'s generated tables follow (:mod:`unildr_lab.docs_gen`)."""
+    from . import docs_gen
+
+    if Path(out).resolve() == (docs_gen.ROOT / docs_gen.RESULTS_JSON).parent:
+        for path in docs_gen.write():
+            print(f"reproduce: updated {path}")
+
+
 def _cmd_reproduce(args) -> int:
     from dataclasses import replace
 
@@ -91,6 +101,7 @@ def _cmd_reproduce(args) -> int:
             return 2
         print(f"reproduce --report: {len(stored['rows'])} rows of {args.out}/results.json -> "
               f"{args.out}/RESULTS.md and the figures")
+        _regenerate_docs(Path(args.out))
         return 0
     plan = QUICK if args.quick else FULL
     if args.tasks:
@@ -104,6 +115,7 @@ def _cmd_reproduce(args) -> int:
                     command=cmd)
     print(f"reproduce: {len(res['rows'])} rows in {res['meta']['wall_seconds']:.0f} s -> "
           f"{args.out}/results.json, results.csv, RESULTS.md")
+    _regenerate_docs(Path(args.out))
     return 0
 
 

@@ -317,19 +317,15 @@ def write_results(rows: list[dict], meta: dict, out_dir: Path) -> None:
 
 def report(out_dir: Path) -> dict:
     """Rewrite ``RESULTS.md`` and the figures from an existing ``out_dir/results.json`` (no
-    training, no evaluation; the stored meta, wall time and commit are kept); for the
-    repository's own ``figures/`` also the generated tables of the README and ``docs/``
-    (:func:`unildr_lab.docs_gen.write`)."""
+    training, no evaluation; the stored meta, wall time and commit are kept). The README's and
+    ``docs/``'s generated tables are rewritten by the caller (``unildr-lab reproduce``, with
+    :func:`unildr_lab.docs_gen.write`)."""
     path = Path(out_dir) / "results.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: run `unildr-lab reproduce` first")
     stored = json.loads(path.read_text())
     _write_text(Path(out_dir) / "RESULTS.md", results_markdown(stored["rows"], stored["meta"]))
     plot_results(stored["rows"], stored["meta"], Path(out_dir))
-    from . import docs_gen  # imported here: docs_gen imports this module
-
-    if Path(out_dir).resolve() == (docs_gen.ROOT / docs_gen.RESULTS_JSON).parent:
-        docs_gen.write()                    # the README's and docs/results.md's tables follow
     return stored
 
 
