@@ -4,7 +4,9 @@ are checked against the shipped checkpoints, the task presets and docs/design.md
 * no notebook says a checkpoint is not shipped when one is (``data/checkpoints/<task>/``);
 * a stated ``Q = n`` or ``d_latent = n`` is the ``n_query`` / ``d_latent`` of the task(s) the
   notebook uses (their presets and their shipped checkpoints);
-* a stated grid size is the task's default grid;
+* a stated grid size is the task's default grid; a stated ``lambda_y = n`` / ``lambda = n`` is the
+  loss weight of the config (``UniLaDiRConfig`` defaults and every shipped checkpoint);
+* "three seeds" for ``unildr-lab reproduce`` is the number of seeds of its default plan;
 * teacher steps are printed from ``s_1`` (no notebook prints ``s_0``);
 * the kit's design doc is linked by anchors that exist, never as "SPEC §n";
 * figures go to ``figures/nb/`` (git-ignored): no notebook writes under ``../figures`` itself.
@@ -72,12 +74,16 @@ def design_anchors() -> set[str]:
 NOT_SHIPPED = re.compile(r"no\s+([\w-]+)\s+checkpoints?\s+(?:is|are)\s+(?:yet\s+)?shipped", re.I)
 Q_CLAIM = re.compile(r"\bQ\s*=\s*(\d+)")
 D_CLAIM = re.compile(r"\bd_?(?:\\?_)?latent\s*=\s*(\d+)|\bd\s*=\s*(\d+)")
+LAMBDA_CLAIM = re.compile(r"\\lambda(_y)?\s*=\s*(\d+(?:\.\d+)?)")
+SEEDS_CLAIM = re.compile(r"reproduce`?[^.]*?\bwith\s+(\w+)\s+seeds", re.I)
+NUMBERS = {"one": 1, "two": 2, "three": 3, "four": 4, "five": 5}
 GRID_CLAIM = re.compile(r"(\d+)\s*[x×]\s*(\d+)(?:\s+\w+)?\s+by default", re.I)
 
 
 def problems(name: str, markdown: list[str], code: list[str], tasks: list[str],
              shipped_: dict[str, list[str]], fields: dict[str, dict[str, set[int]]],
-             anchors: set[str], grids: dict[str, int]) -> list[str]:
+             anchors: set[str], grids: dict[str, int], lambdas: dict[str, set[float]],
+             seeds: int) -> list[str]:
     """Every contradiction found in one notebook's text."""
     out = []
     prose = "\n".join(markdown)
@@ -95,6 +101,14 @@ def problems(name: str, markdown: list[str], code: list[str], tasks: list[str],
         if "pointer-chase" in tasks and (int(m.group(1)), int(m.group(2))) != (grids["pointer-chase"],) * 2:
             out.append(f"{name}: states a {m.group(1)} x {m.group(2)} default grid, "
                        f"the task's is {grids['pointer-chase']}")
+    for m in LAMBDA_CLAIM.finditer(prose):
+        key = "lambda_y" if m.group(1) else "lambda_diff"
+        if float(m.group(2)) not in lambdas[key]:
+            out.append(f"{name}: states {m.group(0)!r}, but {key} is {sorted(lambdas[key])}")
+    for m in SEEDS_CLAIM.finditer(prose):
+        n = NUMBERS.get(m.group(1).lower(), int(m.group(1)) if m.group(1).isdigit() else None)
+        if n is not None and n != seeds:
+            out.append(f"{name}: says reproduce runs {m.group(1)} seeds, its default plan has {seeds}")
     if "SPEC" in prose or any("SPEC" in c for c in code):
         out.append(f"{name}: cites 'SPEC'; link docs/design.md#<anchor> instead")
     for m in re.finditer(r"design\.md#([\w-]+)", prose):
@@ -113,8 +127,18 @@ def context():
     from unildr_lab.tasks import get_task
 
     tasks = sorted({t for ts in TASKS.values() for t in ts})
+    from unildr_lab.config import UniLaDiRConfig
+    from unildr_lab.reproduce import Plan
+
+    defaults = UniLaDiRConfig.__dataclass_fields__
+    lambdas = {k: {float(defaults[k].default)} for k in ("lambda_y", "lambda_diff")}
+    for cfg in (ROOT / "data" / "checkpoints").glob("*/*/config.json"):
+        model = json.loads(cfg.read_text())["model"]
+        for k in lambdas:
+            lambdas[k].add(float(model[k]))
     return dict(shipped_=shipped(), fields={t: model_fields(t) for t in tasks}, anchors=design_anchors(),
-                grids={"pointer-chase": get_task("pointer-chase").cfg.grid})
+                grids={"pointer-chase": get_task("pointer-chase").cfg.grid}, lambdas=lambdas,
+                seeds=len(Plan().seeds))
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
@@ -131,12 +155,15 @@ def test_checker_catches_contradictions(context):
     """The contradictions issue 23 found, stated in a notebook: each one is reported."""
     q = min(context["fields"]["pointer-chase"]["n_query"]) + 3
     md = [f"No tabletop checkpoint is shipped. Blocks of Q = {q} tokens, d_latent = 999;",
-          "a 7 x 7 grid by default; see SPEC §3.2 and [x](../docs/design.md#no-such-section)."]
+          "a 7 x 7 grid by default; see SPEC §3.2 and [x](../docs/design.md#no-such-section).",
+          "With $\\lambda_y = 7$, $\\lambda = 0.5$;",
+          "`unildr-lab reproduce` trains every variant with two seeds."]
     code = ['for i, s in enumerate(ex.steps):\n    print(f"s_{i}")', 'FIG = Path("../figures")']
     if not context["shipped_"].get("tabletop"):
         pytest.skip("no tabletop checkpoint shipped: the first claim would be true")
     found = problems("fake.ipynb", md, code, ["pointer-chase"], **context)
-    expected = ("ships", "Q = ", "d_latent = 999", "7 x 7", "SPEC", "no-such-section", "from 0", "figures/nb")
+    expected = ("ships", "Q = ", "d_latent = 999", "7 x 7", "SPEC", "no-such-section", "from 0", "figures/nb",
+                "lambda_y is", "lambda_diff is", "seeds")
     for what in expected:
         assert any(what in f for f in found), (what, found)
 
