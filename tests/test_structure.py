@@ -17,7 +17,7 @@ LONG_OK = {
     "unildr_lab.datasets.zebra_cot": "the Zebra-CoT loader: one reader of one file layout",
 }
 # import circles still to remove, each with where it comes from (owners: remove, then delete here)
-KNOWN_CIRCLES: dict[frozenset, str] = {}
+KNOWN_CIRCLES: dict[frozenset[str], str] = {}
 # paper concept -> the module named after it, and a phrase its docstring must hold
 CONCEPTS = {
     "flow matching": ("unildr_lab.flow", "flow matching"),
@@ -125,6 +125,7 @@ def test_no_import_circle_among_unildr_lab_modules():
         graph[name] = {m for m in imports_of(name) if not name.startswith(m + ".")}
     found = {frozenset(c) for c in cycles(graph)}
     assert found <= set(KNOWN_CIRCLES), [sorted(c) for c in found - set(KNOWN_CIRCLES)]
+    assert set(KNOWN_CIRCLES) <= found, "a known circle is gone: delete it from KNOWN_CIRCLES"
 
 
 def test_runs_and_distributed_import_one_way():
