@@ -27,6 +27,7 @@ import torch
 
 from unildr_lab.runs import load_run
 from unildr_lab.sampler import decode, generate
+from unildr_lab.seeds import HELD_OUT_SEED
 from unildr_lab.tasks.tabletop.scene import PAD_SIZE
 
 
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--n", type=int, default=300)
-    ap.add_argument("--data-seed", type=int, default=10_000)
+    ap.add_argument("--data-seed", type=int, default=HELD_OUT_SEED)
     ap.add_argument("--ode-steps", type=int, default=None,
                     help="Euler steps per thought block (default: the model's ode_steps)")
     args = ap.parse_args(argv)

@@ -1,5 +1,5 @@
-"""Checkpoints (unildr_lab.checkpoint, SPEC §8 "nothing lost"): safetensors + JSON round trip,
-a checkpoint of another configuration or a missing / unreadable file is a clear
+"""Checkpoints (unildr_lab.checkpoint, docs/design.md#what-counts-as-working "nothing lost"):
+safetensors + JSON round trip, a checkpoint of another configuration or a missing / unreadable file is a clear
 ``CheckpointError``, writes are atomic, and no pickle is ever loaded."""
 
 from __future__ import annotations
@@ -192,7 +192,8 @@ def test_the_pickle_scan_flags_what_it_should():
 
 
 def test_no_pickle_anywhere_in_the_package():
-    """SPEC §8: ``torch.load`` only with ``weights_only=True``; no pickle, dill or joblib."""
+    """``torch.load`` only with ``weights_only=True``; no pickle, dill or joblib
+    (docs/design.md#what-counts-as-working)."""
     files = sorted(PACKAGE.rglob("*.py"))
     assert len(files) > 20 and PACKAGE / "checkpoint.py" in files
     bad = {str(f.relative_to(PACKAGE)): u for f in files if (u := pickle_uses(f.read_text()))}

@@ -1,6 +1,7 @@
-"""The command line (unildr_lab.cli, SPEC §7): ``train`` writes a checkpoint folder, ``evaluate``
-prints and writes JSON under every intervention, ``variants`` lists the presets, and bad input
-exits non-zero with a message naming the problem (SPEC §8)."""
+"""The command line (unildr_lab.cli, docs/design.md#commands): ``train`` writes a checkpoint
+folder, ``evaluate`` prints and writes JSON under every intervention, ``variants`` lists the
+presets, and bad input exits non-zero with a message naming the problem
+(docs/design.md#what-counts-as-working)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import pytest
 
 from unildr_lab import runs
 from unildr_lab.cli import main
+from unildr_lab.seeds import HELD_OUT_SEED, held_out_seed
 from unildr_lab.variants import INTERVENTIONS, VARIANTS
 
 RESULT_KEYS = {"accuracy", "n", "by_hops", "n_by_hops", "at_least_hops", "mean_blocks", "stop_correct",
@@ -76,7 +78,7 @@ def test_evaluate_prints_and_writes_json(trained, capsys, tmp_path):
                                                                   if k != "seconds"}
     assert len(written["correct"]) == 8 and written["accuracy"] == sum(written["correct"]) / 8
     assert (shown["n"], shown["intervention"], shown["task"]) == (8, "intact", "pointer-chase")
-    assert (shown["variant"], shown["train_seed"], shown["data_seed"]) == ("unildr", 0, 10_000)
+    assert (shown["variant"], shown["train_seed"], shown["data_seed"]) == ("unildr", 0, held_out_seed(0))
     assert sum(shown["n_by_hops"].values()) == 8 and shown["by_hops"].keys() == shown["n_by_hops"].keys()
     assert all(0 <= v <= 1 for v in shown["by_hops"].values())
     hops = sorted(shown["n_by_hops"], key=int)
@@ -209,10 +211,10 @@ def test_diagnose_reports_teacher_and_generated_chains(tmp_path, capsys):
     for key in ("teacher_forced", "generated", "block_rel_err", "z_spread", "target_floor"):
         assert key in res
     assert 0 <= res["teacher_forced"] <= 1 and 0 <= res["generated"] <= 1
-    assert res["target_floor"]["image"] > 0 and res["data_seed"] == 10_000
+    assert res["target_floor"]["image"] > 0 and res["data_seed"] == held_out_seed(0)
     # the floor is the variance of the image teacher targets across examples
     task = get_task("pointer-chase")
-    imgs = [s.gt for e in task.sample(6, seed=10_000) for s in e.steps if s.modality == "image"]
+    imgs = [s.gt for e in task.sample(6, seed=held_out_seed(0)) for s in e.steps if s.modality == "image"]
     import torch
     # against a float64 reference: the kit's float32 variance over the N = 7 images and mean over
     # F = 48 features are within (N + F) u = 3.3e-6 relative of it on any processor (1e-6 absolute,
@@ -221,7 +223,7 @@ def test_diagnose_reports_teacher_and_generated_chains(tmp_path, capsys):
     assert res["target_floor"]["image"] == pytest.approx(want, rel=1e-5, abs=0)
     # one error per block position of the teacher chains, each a non-negative ratio
     d = chain_diagnostics(model, task, n=6)
-    longest = max(e.n_steps for e in task.sample(6, seed=10_000))
+    longest = max(e.n_steps for e in task.sample(6, seed=HELD_OUT_SEED))
     assert set(d["block_rel_err"]) == set(range(1, longest + 1))
     assert all(v >= 0 for v in d["block_rel_err"].values()) and d == chain_diagnostics(model, task, n=6)
     direct = runs.train("pointer-chase", "direct", 0, tmp_path / "direct", steps=1, progress=False,

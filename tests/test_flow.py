@@ -1,4 +1,4 @@
-"""Flow matching against closed forms (SPEC §2: t = 0 is noise, t = 1 is data)."""
+"""Flow matching against closed forms (docs/design.md#conventions: t = 0 is noise, t = 1 is data)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 from unildr_lab import flow
 
 SHAPES = [(3,), (2, 5), (4, 2, 3)]
-METHODS = ["euler", "midpoint", "heun"]
+METHODS = flow.METHODS          # the solvers of flow.integrate, one definition
 
 
 def pair(shape, dtype=torch.float64):

@@ -1,7 +1,8 @@
-"""Masks of the packed passes against an independent statement of SPEC §3.2.
+"""Masks of the packed passes against an independent statement of
+docs/design.md#the-three-packed-passes-and-their-masks.
 
 The expected layouts are written here from the lengths alone: every position gets a label
-``(kind, step, offset, text)`` and ``may_read(a, b)`` says, in the words of the SPEC, whether
+``(kind, step, offset, text)`` and ``may_read(a, b)`` says, in the words of the design doc, whether
 a position labelled ``a`` may read one labelled ``b``. Nothing of :mod:`unildr_lab.masks` is used
 to build the expectation; the returned segments are then checked against the same labels.
 """
@@ -70,7 +71,8 @@ def inside(a: Label, b: Label) -> bool:
 
 
 def may_read(a: Label, b: Label, pass_: str) -> bool:
-    """SPEC §3.2 (and the reconstruction docstring), one rule per line."""
+    """docs/design.md#the-three-packed-passes-and-their-masks (and the reconstruction docstring),
+    one rule per line."""
     same = a.kind == b.kind and a.step == b.step and a.copy == b.copy
     if same:
         return inside(a, b)

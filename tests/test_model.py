@@ -1,5 +1,6 @@
 """``UniLaDiR`` end to end on a tiny configuration: the joint loss, gradients, packing,
-generation (cached = uncached), the ablation variants of SPEC §3.4 and bad input (SPEC §8)."""
+generation (cached = uncached), the ablation variants of docs/design.md#variants and bad input
+(docs/design.md#what-counts-as-working)."""
 
 from __future__ import annotations
 
@@ -488,7 +489,7 @@ def test_decode_reproduces_generation(trained):
     assert [a.tolist() for a in uncached.answers] == [a.tolist() for a in gen.answers]
 
 
-# --- variants (SPEC §3.4) -----------------------------------------------------------------------
+# --- variants (docs/design.md#variants) ---------------------------------------------------------
 
 VARIANTS = {
     "separate": (dict(encoding="separate"), {"text", "image", "state"}),
@@ -615,7 +616,7 @@ def test_regression_trajectories_have_one_shape():
     assert gen.trajectories[0].shape[1:] == gen.trajectories[1].shape[1:]
 
 
-# --- bad input (SPEC §8) ------------------------------------------------------------------------
+# --- bad input (docs/design.md#what-counts-as-working) ------------------------------------------
 
 def replace_input(ex: Example, j: int, piece: Piece) -> Example:
     inputs = list(ex.inputs)

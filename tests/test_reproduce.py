@@ -17,6 +17,7 @@ from unildr_lab.reproduce import (
     summarise,
     verdict,
 )
+from unildr_lab.seeds import held_out_seed
 from unildr_lab.variants import INTERVENTIONS, VARIANTS
 
 TINY = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2)
@@ -63,7 +64,7 @@ def test_files_and_columns(done):
         {("direct", "intact")} | {("unildr", iv) for iv in INTERVENTIONS})
     for r in rows:
         assert r["metric"] == "accuracy" and 0 <= float(r["value"]) <= 1 and r["n"] == "6"
-        assert int(r["eval_seed"]) == 10_000 + int(r["train_seed"])
+        assert int(r["eval_seed"]) == held_out_seed(int(r["train_seed"]))
         assert r["commit"]
     stored = json.loads((fig / "results.json").read_text())
     assert stored["columns"] == list(COLUMNS) and len(stored["rows"]) == len(rows)

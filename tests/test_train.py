@@ -1,6 +1,7 @@
 """The trainer (unildr_lab.train) and one training run (unildr_lab.runs.train) on pointer-chase
 with a tiny model: the learning-rate schedule, gradient clipping, bf16, periodic evaluation, the
-files a run writes (atomically), seeding, and ``--resume`` giving the uninterrupted result (SPEC §8)."""
+files a run writes (atomically), seeding, and ``--resume`` giving the uninterrupted result
+(docs/design.md#what-counts-as-working)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import torch
 from safetensors.torch import load_file
 
 from unildr_lab import runs
+from unildr_lab.seeds import held_out_seed
 from unildr_lab.tasks.pointer_chase import PointerChase
 from unildr_lab.train import TrainConfig, Trainer, lr_at
 
@@ -232,7 +234,7 @@ def test_periodic_evaluation_is_recorded_once_per_period(tmp_path):
         assert EVAL_KEYS <= e.keys() and "correct" not in e
         assert e["n"] == 4 and sum(e["n_by_hops"].values()) == 4
         assert 0 <= e["accuracy"] <= 1 and 0 <= e["stop_correct"] <= 1
-        assert e["data_seed"] == 10_000                  # held-out data, never a training seed
+        assert e["data_seed"] == held_out_seed(0)        # held-out data, never a training seed
 
 
 def test_evaluation_only_at_the_end_without_eval_every(tmp_path):

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .seeds import HELD_OUT_SEED, held_out_seed
 
 
 def _cmd_train(args) -> int:
@@ -42,7 +43,7 @@ def _cmd_evaluate(args) -> int:
         raise ValueError(f"--intervention {args.intervention} needs a latent chain, but "
                          f"{args.checkpoint} is a {cfg_json.get('variant', 'direct')!r} model "
                          "(reasoning=False); use --intervention intact")
-    data_seed = args.data_seed if args.data_seed is not None else 10_000 + int(cfg_json.get("seed", 0))
+    data_seed = args.data_seed if args.data_seed is not None else held_out_seed(cfg_json.get("seed", 0))
     res = task.evaluate(model, n=args.n, data_seed=data_seed, intervention=args.intervention,
                         progress=not args.quiet)
     res = {"checkpoint": str(args.checkpoint), "task": task.name,
@@ -60,7 +61,7 @@ def _cmd_diagnose(args) -> int:
     from .runs import load_run
 
     model, task, cfg_json = load_run(Path(args.checkpoint))
-    data_seed = args.data_seed if args.data_seed is not None else 10_000 + int(cfg_json.get("seed", 0))
+    data_seed = args.data_seed if args.data_seed is not None else held_out_seed(cfg_json.get("seed", 0))
     res = chain_diagnostics(model, task, n=args.n, data_seed=data_seed)
     res = {"checkpoint": str(args.checkpoint), **res}
     print(json.dumps(res, indent=2))
@@ -133,6 +134,7 @@ def _count(minimum: int):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .tasks import TASKS, TOYS
     from .variants import INTERVENTIONS, VARIANTS
 
     p = argparse.ArgumentParser(prog="unildr-lab", description=__doc__)
@@ -140,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     t = sub.add_parser("train", help="train one task x variant x seed")
-    t.add_argument("--task", default="pointer-chase", choices=("pointer-chase", "tabletop", "zebra-cot"))
+    t.add_argument("--task", default="pointer-chase", choices=TASKS)
     t.add_argument("--data", default=None,
                    help="zebra-cot: a local Parquet file or folder in the Zebra-CoT layout")
     t.add_argument("--skip-bad", action="store_true",
@@ -164,7 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="evaluate a checkpoint; prints and writes JSON")
     e.add_argument("checkpoint")
     e.add_argument("--data-seed", type=int, default=None,
-                   help="seed of the evaluation data (default 10000 + train seed; never a training seed)")
+                   help=f"seed of the evaluation data (default {HELD_OUT_SEED} + train seed; "
+                        "never a training seed)")
     e.add_argument("--n", type=_count(1), default=500, help="number of held-out examples")
     e.add_argument("--intervention", default="intact", choices=INTERVENTIONS)
     e.add_argument("--json", default=None, help="write the results to this JSON file")
@@ -173,17 +176,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("diagnose", help="teacher vs generated chain, block by block (text tasks)")
     d.add_argument("checkpoint")
-    d.add_argument("--data-seed", type=int, default=None, help="default 10000 + train seed")
+    d.add_argument("--data-seed", type=int, default=None, help=f"default {HELD_OUT_SEED} + train seed")
     d.add_argument("--n", type=_count(1), default=200)
     d.add_argument("--json", default=None)
     d.set_defaults(func=_cmd_diagnose)
 
-    from .reproduce import ANALYSES, TASKS
+    from .reproduce import ANALYSES
 
     r = sub.add_parser("reproduce", help="train and evaluate every ablation, 3 seeds; write figures/")
     r.add_argument("--quick", action="store_true", help="a small version: 1 seed, short training")
     r.add_argument("--jobs", type=_count(1), default=1, help="runs trained in parallel processes")
-    r.add_argument("--tasks", nargs="+", choices=TASKS, default=None)
+    r.add_argument("--tasks", nargs="+", choices=TOYS, default=None)
     r.add_argument("--analyses", nargs="+", choices=list(ANALYSES), default=None)
     r.add_argument("--seeds", nargs="+", type=int, default=None)
     r.add_argument("--runs", default="runs/reproduce", help="folder of the run checkpoints (resumable)")

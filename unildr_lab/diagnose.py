@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import torch
 
+from .seeds import HELD_OUT_SEED
+
 
 @torch.no_grad()
-def chain_diagnostics(model, task, n: int = 200, data_seed: int = 10_000, seed: int = 0) -> dict:
+def chain_diagnostics(model, task, n: int = 200, data_seed: int = HELD_OUT_SEED, seed: int = 0) -> dict:
     if model.cfg.output != "text" or not model.cfg.reasoning:
         raise ValueError("chain_diagnostics needs a text-output model with a latent chain")
     model.eval()

@@ -13,9 +13,10 @@ import torch
 from tqdm.auto import tqdm
 
 from .interventions import intervene
+from .seeds import HELD_OUT_SEED
 
 
-def evaluate_answers(model, task, n: int = 500, data_seed: int = 10_000,
+def evaluate_answers(model, task, n: int = 500, data_seed: int = HELD_OUT_SEED,
                      intervention: str = "intact", batch_size: int = 128,
                      progress: bool = False) -> dict:
     """Accuracy of a VLM-task model on ``n`` examples drawn with ``data_seed``.

@@ -105,7 +105,7 @@ def _continuation(model: UniLaDiR, examples, z_star, xs) -> tuple[Tensor, Tensor
     Q = cfg.n_query
     Ks = [z.shape[0] for z in z_star]
     clean = [emb.block(z, "clean") if K else None for z, K in zip(z_star, Ks, strict=True)]  # (K, Q, D)
-    if cfg.output == "action":   # drawn exactly as in UniLaDiR._continuation
+    if cfg.output == "action":   # drawn exactly as in ActionHead.training_inputs
         a = torch.stack([ex.output.data for ex in examples]).to(emb.latent_in.weight)  # (B, H, A)
         eps, t = torch.randn_like(a), torch.rand(a.shape[0], dtype=a.dtype)
         act_in = emb.actions(flow.interpolate(eps, a, t), t)                   # (B, H, D)

@@ -29,11 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from .checkpoint import atomic_write, write_json
+from .seeds import HELD_OUT_SEED, held_out_seed
+from .tasks import TOYS
 from .variants import INTERVENTIONS, VARIANTS, get_variant
 
-TASKS = ("pointer-chase", "tabletop")
+TASKS = TOYS                       # the generated toys: no data to fetch
 SEEDS = (0, 1, 2)
-EVAL_SEED_OFFSET = 10_000          # held-out data of run seed s: data seed 10_000 + s
+EVAL_SEED_OFFSET = HELD_OUT_SEED   # held-out data of run seed s: data seed held_out_seed(s)
 
 # analysis -> (the variants it compares, the one the paper's method is, what the paper reports)
 ANALYSES: dict[str, dict] = {
@@ -139,14 +141,14 @@ def _run_job(task: str, run: str, seed: int, folder: str, steps: int | None, eva
         else:
             t0 = time.perf_counter()
             kw = {"timing": False} if task == "tabletop" else {}
-            res = task_obj.evaluate(model, n=eval_n, data_seed=EVAL_SEED_OFFSET + seed, intervention=iv,
+            res = task_obj.evaluate(model, n=eval_n, data_seed=held_out_seed(seed), intervention=iv,
                                     **kw)
             res = {k: v for k, v in res.items() if k != "correct"}
             res["eval_seconds"] = time.perf_counter() - t0
             write_json(path, res)
         out.append({"task": task, "run": run, "seed": seed, "intervention": iv,
                     "metric": METRIC[task], "value": float(res[METRIC[task]]), "n": int(res[COUNT[task]]),
-                    "train_seed": seed, "eval_seed": EVAL_SEED_OFFSET + seed,
+                    "train_seed": seed, "eval_seed": held_out_seed(seed),
                     "train_seconds": round(float(metrics["train_seconds"]), 2),
                     "eval_seconds": round(float(res["eval_seconds"]), 2),
                     "detail": res.get("by_hops") or res.get("by_task") or {}})
@@ -261,7 +263,7 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
                  f"{t}: {(meta['plan'].get('steps') or {}).get(t) or 'the task preset'}" for t in tasks)
              + "; evaluated on " + ", ".join(
                  f"{(meta['plan'].get('eval_n') or {}).get(t, 100)} {COUNT_WORD[t]} ({t})" for t in tasks),
-             f"- seeds: {meta['plan']['seeds']} (train seed s, held-out data seed {EVAL_SEED_OFFSET} + s); "
+             f"- seeds: {meta['plan']['seeds']} (train seed s, held-out data seed {HELD_OUT_SEED} + s); "
              "mean ± std over seeds of per-example correctness (pointer-chase: answer accuracy; "
              "tabletop: rollout success)",
              "- table cells: mean ± std over seeds (each seed's value in seed order)",

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from .tasks import TASKS
+
 
 @dataclass(frozen=True)
 class Variant:
     name: str
     overrides: dict = field(default_factory=dict)
-    tasks: tuple[str, ...] = ("pointer-chase", "tabletop", "zebra-cot")
+    tasks: tuple[str, ...] = TASKS
     analysis: str = ""          # which analysis of the paper it belongs to
     summary: str = ""
 

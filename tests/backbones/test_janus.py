@@ -1,6 +1,7 @@
-"""The ``janus-tiny`` backbone (a tiny random JanusConfig): the protocol, the leak test of SPEC §8
-under sdpa and eager attention, the KV cache, the mixture of transformers, the frozen image
-encoder and vocabulary, loading from a local folder, and UniLaDiR end to end on it."""
+"""The ``janus-tiny`` backbone (a tiny random JanusConfig): the protocol, the leak test of
+docs/design.md#what-counts-as-working under sdpa and eager attention, the KV cache, the mixture of
+transformers, the frozen image encoder and vocabulary, loading from a local folder, and UniLaDiR
+end to end on it."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The ``tiny`` backbone: the leak test of SPEC §8, the KV cache, and its input checks."""
+"""The ``tiny`` backbone: the leak test of docs/design.md#what-counts-as-working, the KV cache, and its
+input checks."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The ``pointer-chase`` toy (SPEC §4): deterministic, training and held-out data never meet,
+"""The ``pointer-chase`` toy (docs/design.md#toy-tasks): deterministic, training and held-out data never meet,
 the teacher chain (start cell then one cell per hop, text and image alternating) says what the
 puzzle says, and the frozen encoder's read-out of a rendered grid is exact."""
 
@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from unildr_lab.seeds import HELD_OUT_SEED
 from unildr_lab.tasks import get_task
 from unildr_lab.tasks.pointer_chase import (
     DIM,
@@ -116,7 +117,7 @@ def grid_key(ex) -> tuple:
 
 
 def test_held_out_grids_never_appear_in_training(task):
-    held_out = [e for seed in (0, 1, 10_000) for e in task.sample(100, seed=seed)]
+    held_out = [e for seed in (0, 1, HELD_OUT_SEED) for e in task.sample(100, seed=seed)]
     training = [e for seed in (0, 1) for step in range(10) for e in task.batch(step, 16, seed)]
     assert all(held_out_grid(e.meta["puzzle"]) for e in held_out)
     assert not any(held_out_grid(e.meta["puzzle"]) for e in training)

@@ -13,6 +13,7 @@ from PIL import Image
 from unildr_lab import runs
 from unildr_lab.cli import main
 from unildr_lab.datasets.zebra_cot import ZebraCoTError, sample_rows, write_zebra_cot_sample
+from unildr_lab.seeds import HELD_OUT_SEED
 from unildr_lab.tasks import get_task
 from unildr_lab.tasks.zebra_cot import words_of
 
@@ -59,7 +60,7 @@ def test_train_and_load_a_run(data, tmp_path):
     a, b = task.sample(4, seed=1), task2.sample(4, seed=1)
     for x, y in zip(a, b, strict=True):
         torch.testing.assert_close(x.inputs[0].data, y.inputs[0].data)
-    res = task2.evaluate(model, n=8, data_seed=10_000)
+    res = task2.evaluate(model, n=8, data_seed=HELD_OUT_SEED)
     assert res["n"] == 8 and 0.0 <= res["accuracy"] <= 1.0
 
 
