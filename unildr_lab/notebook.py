@@ -102,9 +102,16 @@ def _from_folder(folder: Path, source: str) -> Loaded:
 
 def estimate_seconds(task_name: str, variant: str, steps: int) -> tuple[float | None, str]:
     """An estimate of training ``steps`` steps: from a shipped or finished run's metrics.json
-    (its seconds per step, same task) scaled to ``steps``; ``(None, why)`` without one."""
-    candidates = [CKPT / task_name / variant, RUNS / task_name / variant,
-                  *sorted((CKPT / task_name).glob("*"))]
+    (its seconds per step, same task; the same variant, else ``unildr``) scaled to ``steps``;
+    ``(None, why)`` without one."""
+    # the same variant first, then the method (a reasoning variant costs about what unildr costs;
+    # direct, without a chain, is far cheaper and only stands in for itself)
+    others = [f for f in sorted((CKPT / task_name).glob("*"))
+              if f.name not in (variant, "unildr", "direct")]
+    candidates = [CKPT / task_name / variant, RUNS / task_name / variant, CKPT / task_name / "unildr",
+                  *others]
+    if variant == "direct":
+        candidates.append(CKPT / task_name / "direct")
     for folder in candidates:
         m = folder / "metrics.json"
         if m.is_file():
