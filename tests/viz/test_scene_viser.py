@@ -99,3 +99,20 @@ def test_scene_exports_to_self_contained_html(tmp_path):
     # the server is gone: its port is free again
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
+
+
+def test_frame_looks_at_the_cloud_from_a_fitting_distance():
+    from unildr_lab.viz.scene_viser import frame, serving
+
+    scene = TabletopEnv().reset(1, "relay")
+    cloud = point_cloud(scene, 256)
+    with serving() as server:
+        position, look_at = frame(server, cloud, margin=1.0, fov_deg=50.0)
+        cam = server.initial_camera
+        assert np.allclose(cam.look_at, look_at) and np.allclose(cam.position, position)
+    xyz = cloud[:, :3]
+    assert np.allclose(look_at, (xyz.min(0) + xyz.max(0)) / 2)
+    radius = np.linalg.norm(xyz.max(0) - xyz.min(0)) / 2
+    # the bounding sphere just fits the field of view: dist * sin(fov / 2) = radius
+    assert np.isclose(np.linalg.norm(position - look_at) * np.sin(np.radians(25.0)), radius)
+    assert position[2] > look_at[2]                      # from above the table
