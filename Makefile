@@ -17,8 +17,9 @@ setup: $(STAMP)
 ## LAB_DIR and LAB_ARGS (extra jupyter options, e.g. --port=8899) are for tests and other setups.
 LAB_DIR  ?= notebooks
 LAB_ARGS ?=
+JUPYTER  ?= .venv/bin/jupyter
 lab: $(STAMP)
-	.venv/bin/jupyter lab --ip=127.0.0.1 --no-browser --notebook-dir=$(LAB_DIR) \
+	$(JUPYTER) lab --ip=127.0.0.1 --no-browser --notebook-dir=$(LAB_DIR) \
 	  $$(if [ "$$(id -u)" = 0 ]; then echo --allow-root; fi) $(LAB_ARGS)
 
 ## The whole test suite: unit tests, then every notebook with nbval in fast mode.

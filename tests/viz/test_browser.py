@@ -234,6 +234,32 @@ def test_make_lab_as_a_normal_user():
         shutil.rmtree(base, ignore_errors=True)
 
 
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("runuser") is None,
+                    reason="needs root (to become another user) and runuser")
+def test_make_lab_command_line_as_a_normal_user():
+    """What ``make lab`` runs as an unprivileged user, with a stand-in for jupyter that prints
+    its arguments (works where that user cannot run the venv): 127.0.0.1, no --allow-root."""
+    import tempfile
+
+    base = Path(tempfile.mkdtemp(prefix="unildr-lab-args-"))
+    try:
+        base.chmod(0o755)
+        fake = base / "jupyter"
+        fake.write_text('#!/bin/sh\necho "ARGS: $*"\n')
+        fake.chmod(0o755)
+        res = subprocess.run(["runuser", "-u", "nobody", "--", "make", "--no-print-directory", "-o",
+                              ".venv/.env-stamp", "lab", f"JUPYTER={fake}"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+        args = next((ln for ln in res.stdout.splitlines() if ln.startswith("ARGS:")), None)
+        assert args is not None, res.stdout + res.stderr
+        assert "--ip=127.0.0.1" in args and "--allow-root" not in args, args
+        as_root = subprocess.run(["make", "--no-print-directory", "-o", ".venv/.env-stamp", "lab",
+                                  f"JUPYTER={fake}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert "--allow-root" in as_root.stdout, as_root.stdout + as_root.stderr
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+
 def _cmdlines(pgid: int) -> list[str]:
     out = []
     for p in Path("/proc").glob("[0-9]*"):
