@@ -13,7 +13,13 @@ Prints, on ``n`` frames of held-out expert demos (:meth:`Tabletop.sample`):
   than the mean block);
 - for ``relay`` frames heading for ``carry`` (where the hops decide the pad), the share per hop
   count for each chain. A high teacher-chain share with a low generated-chain one says the
-  action stream uses its latents and the generator is the bottleneck.
+  action stream uses its latents and the generator is the bottleneck;
+- with ``--hops N`` (a latent policy), on the first frame of N held-out ``relay`` demos, for
+  each hop block: the share of generated blocks (free, and teacher-forced: from the true
+  earlier blocks) nearest the block of the *right* pad among the blocks of the same imagined
+  keyframe moved over each pad (chance: one in ``relay_pads``); and, per family, the spread
+  of the first block z*_1 across scenes against the generator's error on it (a generator
+  whose error is larger than the spread cannot tell the scenes' blocks apart).
 """
 
 from __future__ import annotations
@@ -25,10 +31,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from unildr_lab.chain import Example, Step
 from unildr_lab.runs import load_run
-from unildr_lab.sampler import decode, generate
+from unildr_lab.sampler import _sample_block, decode, generate, generate_chain, start_prefix
 from unildr_lab.seeds import HELD_OUT_SEED
+from unildr_lab.tasks.tabletop.expert import imagined_hops, run_expert
+from unildr_lab.tasks.tabletop.families import relay_path
 from unildr_lab.tasks.tabletop.scene import PAD_SIZE
+from unildr_lab.tasks.tabletop.sim import TabletopEnv
+from unildr_lab.tasks.tabletop.task import _features, eval_scene_seed
 
 
 def _xy_error(task, actions: torch.Tensor, ex) -> np.ndarray:
@@ -42,11 +53,74 @@ def _share(err: np.ndarray) -> str:
     return f"{np.mean(err <= PAD_SIZE / 2):.2f}" if len(err) else "-"
 
 
+def _first_frames(task, family: str, n: int, data_seed: int):
+    """Examples at tau0 = 0 of the first ``n`` successful held-out expert demos of ``family``."""
+    env, demos, i = TabletopEnv(task.sim_config), [], 0
+    while len(demos) < n and i < 10 * n:
+        d = run_expert(env, eval_scene_seed(data_seed, i), family)
+        i += 1
+        if d.success:
+            demos.append(d)
+    return demos, [task.example_from_demo(d, 0, 1, 0) for d in demos]
+
+
+def hop_blocks(model, task, n: int, data_seed: int) -> None:
+    """The ``--hops`` measures (see the module docstring)."""
+    cfg, hm = model.cfg, task.cfg.hop_modalities
+    g = torch.Generator().manual_seed(0)
+    demos, exs = _first_frames(task, "relay", n, data_seed)
+    right: dict[tuple[int, int], list[tuple[bool, bool]]] = defaultdict(list)
+    with torch.no_grad():
+        for d, ex in zip(demos, exs, strict=True):
+            z_star = model.encode([ex])[0]                                    # (K, Q, d)
+            free = generate_chain(model, [ex], generator=g)[0].latents[0]
+            scene, path = d.scenes[0], relay_path(d.scenes[0])
+            for j, hop in enumerate(imagined_hops(scene)):
+                k = (j + 1) * len(hm) - 1                                     # the hop's last block
+                cands = []
+                for p in range(scene.n_pads):                                 # the hop moved over pad p
+                    s = hop.copy()
+                    s.gripper_pos = np.array([*scene.pad_pos[p], hop.gripper_pos[2]])
+                    s.block_pos[scene.subject] = s.gripper_pos
+                    e = task.encode(task.observe_hop(s, d.seed))
+                    steps = list(ex.steps)
+                    for i, m in enumerate(hm):
+                        f = _features(e, m)
+                        f = task.ground(f, d.instruction) if m == "pointcloud" else f
+                        steps[j * len(hm) + i] = Step(m, f)
+                    cands.append(model.encode([Example(ex.inputs, steps, ex.output, ex.meta)])[0][k])
+                cands = torch.stack(cands).flatten(1)                          # (P, Q * d)
+                noise = torch.randn(1, cfg.n_query, cfg.d_latent, generator=g) * cfg.latent_temperature
+                forced = _sample_block(model, start_prefix(model, [ex], [z_star[:k]]), noise,
+                                       cfg.ode_steps, cfg.ode_method, False)[0]
+                near = [int((cands - z.flatten()).norm(dim=1).argmin()) == path[j]
+                        for z in (free[k] if len(free) > k else forced, forced)]
+                right[(scene.hops, j + 1)].append(tuple(near))
+    print(f"relay hop blocks nearest the right pad's (chance {1 / task.sim_config.relay_pads:.2f}), "
+          f"free / teacher-forced:")
+    for (h, j), v in sorted(right.items()):
+        a = np.array(v, dtype=float).mean(0)
+        print(f"  {h} hop{'s' if h > 1 else ''}, block {j}: {a[0]:.2f} / {a[1]:.2f} (n={len(v)})")
+    for family in task.cfg.families:
+        _, exs = _first_frames(task, family, n, data_seed)
+        with torch.no_grad():
+            z1 = torch.stack([z[0] for z in model.encode(exs)]).flatten(1)              # (n, Q * d)
+            pre = start_prefix(model, exs, [z[:0] for z in model.encode(exs)])
+            noise = torch.randn(len(exs), cfg.n_query, cfg.d_latent, generator=g) * cfg.latent_temperature
+            zg = _sample_block(model, pre, noise, cfg.ode_steps, cfg.ode_method, False).flatten(1)
+        spread = (z1 - z1.mean(0)).norm(dim=1).mean()
+        print(f"{family}, block 1 ({exs[0].steps[0].modality}): spread of z*_1 {spread:.2f}, "
+              f"generator error {(zg - z1).norm(dim=1).mean():.2f}, generated to the mean "
+              f"{(zg - z1.mean(0)).norm(dim=1).mean():.2f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--n", type=int, default=300)
     ap.add_argument("--data-seed", type=int, default=HELD_OUT_SEED)
+    ap.add_argument("--hops", type=int, default=0,
+                    help="relay demos for the hop-block measures (0: skip them)")
     ap.add_argument("--ode-steps", type=int, default=None,
                     help="Euler steps per thought block (default: the model's ode_steps)")
     args = ap.parse_args(argv)
@@ -93,6 +167,8 @@ def main(argv: list[str] | None = None) -> None:
                 by[name].append(f"{h} hop{'s' if h > 1 else ''} {_share(e[sel])} (n={int(sel.sum())})")
         for name, parts in by.items():
             print(f"relay, heading for carry ({name} chain): " + ", ".join(parts))
+    if args.hops and model.cfg.reasoning:
+        hop_blocks(model, task, args.hops, args.data_seed)
 
 
 if __name__ == "__main__":

@@ -1,14 +1,18 @@
-"""The tabletop results table: closed-loop success of the shipped policies on held-out scenes.
+"""The tabletop results: closed-loop success of trained policies, one run per training seed.
 
-    python experiments/tabletop_table.py --jobs 2 --json figures/tabletop.json
+    python experiments/tabletop_table.py --jobs 2 --json figures/tabletop.json \
+        --unildr data/checkpoints/tabletop/unildr runs/tabletop/unildr-s1 runs/tabletop/unildr-s2 \
+        --direct data/checkpoints/tabletop/direct runs/tabletop/direct-s1 runs/tabletop/direct-s2
 
-For each evaluation seed (default 10000, 10001, 10002: held-out reset seeds, never a training
-scene) it runs ``n`` rollouts (families in turn) of ``direct`` (intact) and of ``unildr``
-(intact and each latent intervention, applied at every reasoning update), then times both
-policies' decisions per second at batch size 1, back to back, alternating, ``--rate-repeats``
-times each (the paper's protocol, :func:`unildr_lab.tasks.tabletop.rollout.control_rate`).
-Prints one markdown table per analysis (mean and std over the seeds, per family and
-overall) and writes every measurement, with seeds and commit, to ``--json``.
+Each run (its training seed s read from its ``metrics.json``) is evaluated on ``--n`` held-out
+rollouts of evaluation seed ``HELD_OUT_SEED + s`` (families in turn; reset seeds never met in
+training), ``unildr`` runs also under every latent intervention (applied at every reasoning
+update, paper App. B.4); then both policies' decisions per second are timed at batch size 1,
+back to back, alternating (the paper's protocol,
+:func:`unildr_lab.tasks.tabletop.rollout.control_rate`). Prints markdown tables (mean and
+std over the training seeds; per family, the look-up family per hop count, the gap on 2+ hops
+per seed) and writes every measurement, with seeds, train seconds and commit, to ``--json``
+(``docs/tabletop.md``'s status tables are generated from it, :mod:`unildr_lab.docs_gen`).
 """
 
 from __future__ import annotations
@@ -22,93 +26,140 @@ from pathlib import Path
 
 import numpy as np
 
-CHECKPOINTS = {"direct": "data/checkpoints/tabletop/direct", "unildr": "data/checkpoints/tabletop/unildr"}
+from unildr_lab.seeds import HELD_OUT_SEED
+
 INTERVENTIONS = ("intact", "zeroed", "shuffled", "cross")
 
 
-def _run(job: tuple[str, str, int, str, int]) -> dict:
+def _meta(folder: str) -> dict:
+    return json.loads((Path(folder) / "metrics.json").read_text())
+
+
+def _run(job: tuple[str, str, str, int]) -> dict:
     import torch
 
     torch.set_num_threads(1)
     from unildr_lab.runs import load_run
 
-    name, folder, data_seed, intervention, n = job
+    name, folder, intervention, n = job
+    meta = _meta(folder)
+    seed = int(meta["seed"])
     model, task, _ = load_run(Path(folder))
-    r = task.evaluate(model, n=n, data_seed=data_seed, intervention=intervention, timing=False)
-    return {"model": name, "data_seed": data_seed, "intervention": intervention,
-            **{k: r[k] for k in ("success", "by_task", "n_rollouts", "mean_steps", "mean_blocks",
+    task = task.for_config(model.cfg)
+    r = task.evaluate(model, n=n, data_seed=HELD_OUT_SEED + seed, intervention=intervention,
+                      timing=False)
+    return {"policy": name, "run": folder, "train_seed": seed, "intervention": intervention,
+            "train_seconds": meta.get("train_seconds"),
+            **{k: r[k] for k in ("success", "by_task", "n_by_task", "by_hops", "n_by_hops",
+                                 "n_rollouts", "data_seed", "mean_steps", "mean_blocks",
                                  "unchanged", "seconds")}}
 
 
-def _rates(folders: dict[str, str], repeats: int, decisions: int) -> dict[str, list[float]]:
+def _rates(pairs: list[tuple[str, str]], repeats: int, decisions: int) -> dict[str, list[float]]:
+    """Decisions per second of the first run of each policy, alternating, ``repeats`` times."""
     import torch
 
     torch.set_num_threads(1)
     from unildr_lab.runs import load_run
     from unildr_lab.tasks.tabletop.rollout import control_rate
 
-    loaded = {k: load_run(Path(f)) for k, f in folders.items()}
-    out: dict[str, list[float]] = {k: [] for k in folders}
+    loaded = {}
+    for name, folder in pairs:
+        model, task, _ = load_run(Path(folder))
+        loaded[name] = (model, task.for_config(model.cfg))
+    out: dict[str, list[float]] = {k: [] for k in loaded}
     for i in range(repeats):
-        for k, (model, task, _) in loaded.items():
-            rate = control_rate(model, task, seed=10_000 + i, decisions=decisions)
-            out[k].append(rate.decisions_per_second)
+        for k, (model, task) in loaded.items():
+            out[k].append(control_rate(model, task, seed=HELD_OUT_SEED + i,
+                                       decisions=decisions).decisions_per_second)
     return out
 
 
-def _mean_std(values: list[float]) -> str:
-    return f"{np.mean(values):.2f} ± {np.std(values):.2f}"
+def _ms(values: list[float]) -> str:
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if values else "-"
+
+
+def two_plus(row: dict) -> float:
+    """Success on the look-up family's rollouts of 2 or more hops (weighted by their counts)."""
+    hops = [h for h in row["by_hops"] if int(h) >= 2]
+    n = sum(row["n_by_hops"][h] for h in hops)
+    return sum(row["by_hops"][h] * row["n_by_hops"][h] for h in hops) / n if n else float("nan")
+
+
+def markdown(stored: dict) -> str:
+    """The tables of a stored result (``--json``), as ``docs/tabletop.md`` shows them."""
+    rows = stored["rows"]
+    fams = list(rows[0]["by_task"])
+    hops = sorted({h for r in rows for h in r["by_hops"]}, key=int)
+    seeds = sorted({r["train_seed"] for r in rows})
+    out = [f"Training seeds {seeds}; {rows[0]['n_rollouts']} held-out rollouts per run and "
+           f"condition (evaluation seed {HELD_OUT_SEED} + training seed); mean ± std over the seeds.",
+           "", "| policy | success | " + " | ".join(fams) + " | relay by hops "
+           + " / ".join(hops) + " | train seconds |", "|---" * (len(fams) + 4) + "|"]
+    for name in ("unildr", "direct"):
+        for iv in INTERVENTIONS:
+            sel = [r for r in rows if r["policy"] == name and r["intervention"] == iv]
+            if not sel:
+                continue
+            label = name if iv == "intact" else f"{name}, {iv} chain"
+            by_h = " / ".join(_ms([r["by_hops"].get(h, np.nan) for r in sel]) for h in hops)
+            secs = _ms([r["train_seconds"] for r in sel]).replace(".00 ±", " ±") if iv == "intact" else ""
+            out.append(f"| {label} | {_ms([r['success'] for r in sel])} | "
+                       + " | ".join(_ms([r["by_task"][f] for r in sel]) for f in fams)
+                       + f" | {by_h} | {secs} |")
+    gaps = []
+    for s in seeds:
+        u = [r for r in rows if r["policy"] == "unildr" and r["intervention"] == "intact"
+             and r["train_seed"] == s]
+        d = [r for r in rows if r["policy"] == "direct" and r["train_seed"] == s]
+        if u and d:
+            gaps.append(f"seed {s}: {100 * (two_plus(u[0]) - two_plus(d[0])):+.0f}")
+    if gaps:
+        out += ["", "Relay, 2+ hops, `unildr` minus `direct` (points): " + ", ".join(gaps) + "."]
+    rates = stored.get("decisions_per_second")
+    if rates and "unildr" in rates and "direct" in rates:
+        ratio = [u / d for u, d in zip(rates["unildr"], rates["direct"], strict=True)]
+        out += ["", f"Decisions per second at batch size 1 (one thread): `unildr` "
+                f"{_ms(rates['unildr'])}, `direct` {_ms(rates['direct'])}, ratio {_ms(ratio)}."]
+    return "\n".join(out)
 
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[10_000, 10_001, 10_002])
-    ap.add_argument("--n", type=int, default=100, help="rollouts per evaluation seed")
+    ap.add_argument("--unildr", nargs="+", default=["data/checkpoints/tabletop/unildr"])
+    ap.add_argument("--direct", nargs="+", default=["data/checkpoints/tabletop/direct"])
+    ap.add_argument("--n", type=int, default=300, help="rollouts per run and condition")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--rate-repeats", type=int, default=3)
     ap.add_argument("--rate-decisions", type=int, default=160)
-    ap.add_argument("--direct", default=CHECKPOINTS["direct"])
-    ap.add_argument("--unildr", default=CHECKPOINTS["unildr"])
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    folders = {"direct": args.direct, "unildr": args.unildr}
-    jobs = [("direct", folders["direct"], s, "intact", args.n) for s in args.seeds]
-    jobs += [("unildr", folders["unildr"], s, iv, args.n) for s in args.seeds for iv in INTERVENTIONS]
+    jobs = [("direct", f, "intact", args.n) for f in args.direct]
+    jobs += [("unildr", f, iv, args.n) for f in args.unildr for iv in INTERVENTIONS]
     t0 = time.perf_counter()
     if args.jobs > 1:
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
             rows = list(pool.map(_run, jobs))
     else:
         rows = [_run(job) for job in jobs]
-    rates = _rates(folders, args.rate_repeats, args.rate_decisions)
-    wall = time.perf_counter() - t0
-
-    families = list(rows[0]["by_task"])
-    print(f"## Success on held-out scenes (n = {args.n} rollouts per seed, seeds {args.seeds})\n")
-    print("| policy | " + " | ".join(families) + " | overall |")
-    print("|---" * (len(families) + 2) + "|")
-    for name, iv in [("direct", "intact")] + [("unildr", iv) for iv in INTERVENTIONS]:
-        sel = [r for r in rows if r["model"] == name and r["intervention"] == iv]
-        label = name if iv == "intact" else f"unildr, {iv} chain"
-        cells = [_mean_std([r["by_task"][f] for r in sel]) for f in families]
-        print(f"| {label} | " + " | ".join(cells) + f" | {_mean_std([r['success'] for r in sel])} |")
-    ratio = [u / d for u, d in zip(rates["unildr"], rates["direct"], strict=True)]
-    print(f"\n## Decisions per second (batch 1, {args.rate_decisions} timed decisions, "
-          f"{args.rate_repeats} alternating repeats)\n")
-    print(f"direct {_mean_std(rates['direct'])}, unildr {_mean_std(rates['unildr'])}, "
-          f"ratio unildr / direct {_mean_std(ratio)}")
-    print(f"\nwall time {wall:.0f} s")
+    rates = _rates([("unildr", args.unildr[0]), ("direct", args.direct[0])], args.rate_repeats,
+                   args.rate_decisions) if args.rate_repeats else {}
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    stored = {"rows": rows, "decisions_per_second": rates, "n": args.n, "commit": commit,
+              "wall_seconds": time.perf_counter() - t0,
+              "command": "python experiments/tabletop_table.py " + " ".join(argv or [])}
+    print(markdown(stored))
+    print(f"\nwall time {stored['wall_seconds']:.0f} s")
     if args.json:
-        try:
-            commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                    check=True).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            commit = "unknown"
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"rows": rows, "decisions_per_second": rates, "ratio": ratio,
-                                         "seeds": args.seeds, "n": args.n, "commit": commit,
-                                         "wall_seconds": wall, "checkpoints": folders}, indent=1))
+        args.json.write_text(json.dumps(stored, indent=1) + "\n")
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])

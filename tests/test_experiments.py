@@ -64,11 +64,15 @@ def tiny_tabletop_runs(tmp_path_factory):
 
 def test_tabletop_diagnosis_prints_every_measure(tiny_tabletop_runs, capsys):
     diagnose = load_script("tabletop_diagnose")
-    diagnose.main([str(tiny_tabletop_runs / "unildr"), "--n", "8"])
+    diagnose.main([str(tiny_tabletop_runs / "unildr"), "--n", "8", "--hops", "3"])
     out = capsys.readouterr().out
     for key in ("target pose (generated chain)", "target pose (teacher chain)",
-                "target pose (zeroed chain)", "block 1 (", "by the keyframe ahead"):
+                "target pose (zeroed chain)", "block 1 (", "by the keyframe ahead",
+                "relay hop blocks nearest the right pad's", "relay, block 1 (pointcloud): spread"):
         assert key in out
+    shares = re.findall(r"block \d: (\d\.\d\d) / (\d\.\d\d) \(n=(\d+)\)", out)
+    assert shares and all(0 <= float(a) <= 1 and 0 <= float(b) <= 1 for a, b, _ in shares)
+    assert sum(int(n) for *_, n in shares) >= 3                 # every hop block of 3 demos
     diagnose.main([str(tiny_tabletop_runs / "direct"), "--n", "8"])
     out = capsys.readouterr().out
     assert "target pose (generated chain)" in out and "teacher chain" not in out
@@ -79,17 +83,21 @@ def test_tabletop_table_measures_every_condition(tiny_tabletop_runs, tmp_path, c
 
     table = load_script("tabletop_table")
     out_json = tmp_path / "t.json"
-    table.main(["--seeds", "10000", "10001", "--n", "4", "--rate-repeats", "2", "--rate-decisions", "5",
+    table.main(["--n", "4", "--rate-repeats", "2", "--rate-decisions", "5",
                 "--direct", str(tiny_tabletop_runs / "direct"),
                 "--unildr", str(tiny_tabletop_runs / "unildr"),
                 "--json", str(out_json)])
     out = capsys.readouterr().out
-    assert "| unildr, cross chain |" in out and "ratio unildr / direct" in out
+    assert "| unildr, cross chain |" in out and "ratio" in out and "2+ hops" in out
     res = json.loads(out_json.read_text())
-    assert len(res["rows"]) == 2 * (1 + 4) and len(res["decisions_per_second"]["unildr"]) == 2
-    assert {(r["model"], r["intervention"]) for r in res["rows"]} == {
+    assert len(res["rows"]) == 1 + 4 and len(res["decisions_per_second"]["unildr"]) == 2
+    assert {(r["policy"], r["intervention"]) for r in res["rows"]} == {
         ("direct", "intact"), *(("unildr", iv) for iv in table.INTERVENTIONS)}
-    assert all(r["n_rollouts"] == 4 and 0 <= r["success"] <= 1 for r in res["rows"])
+    assert all(r["n_rollouts"] == 4 and 0 <= r["success"] <= 1 and r["train_seed"] == 0
+               and r["data_seed"] == table.HELD_OUT_SEED for r in res["rows"])
+    assert table.markdown(res) in out                          # the stored result renders the same
+    row = {"by_hops": {"1": 1.0, "2": 0.5, "3": 0.0}, "n_by_hops": {"1": 5, "2": 2, "3": 2}}
+    assert table.two_plus(row) == 0.25                         # 2+ hops, weighted by their counts
 
 
 def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):

@@ -12,6 +12,8 @@ file               block                                rendered from
 README.md          ``results``: the headline table      ``figures/results.json`` (``reproduce``)
 docs/results.md    ``results``: the same table          ``figures/results.json``
 docs/benchmarks.md ``benchmarks``: the benchmark tables ``figures/benchmarks.json`` (``benchmarks/run.py``)
+docs/tabletop.md   ``tabletop``: the VLA toy's status    ``figures/tabletop.json``
+                                                        (``experiments/tabletop_table.py``)
 =================  ===================================  ========================================
 
 The headline table compares the method with every other variant of each analysis of the
@@ -36,6 +38,7 @@ from .variants import INTERVENTIONS, VARIANTS
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS_JSON = Path("figures/results.json")
 BENCHMARKS_JSON = Path("figures/benchmarks.json")
+TABLETOP_JSON = Path("figures/tabletop.json")
 
 
 # --- markers ----------------------------------------------------------------------------------
@@ -110,18 +113,30 @@ def headline_table(results: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def _script(path: Path, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 # --- the benchmark tables ---------------------------------------------------------------------
 
 def benchmark_tables(bench: dict) -> str:
     """``benchmarks/run.py``'s ``table()`` of a stored ``benchmarks.json``."""
-    path = ROOT / "benchmarks" / "run.py"
-    spec = importlib.util.spec_from_file_location("_unildr_benchmarks_run", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    text = module.table(bench)
+    text = _script(ROOT / "benchmarks" / "run.py", "_unildr_benchmarks_run").table(bench)
     src = f"From `{BENCHMARKS_JSON}`, written by `.venv/bin/python benchmarks/run.py`"
     commit = bench.get("meta", {}).get("commit")
     return text + "\n\n" + src + (f" at commit `{commit}`" if commit else "") + ".\n"
+
+
+# --- the tabletop status ----------------------------------------------------------------------
+
+def tabletop_tables(stored: dict) -> str:
+    """``experiments/tabletop_table.py``'s ``markdown()`` of a stored ``tabletop.json``."""
+    text = _script(ROOT / "experiments" / "tabletop_table.py", "_unildr_tabletop_table").markdown(stored)
+    return (text + f"\n\nFrom `{TABLETOP_JSON}`, written by `{stored['command']}` at commit "
+            f"`{stored['commit']}`.\n")
 
 
 # --- the files --------------------------------------------------------------------------------
@@ -139,6 +154,9 @@ def targets(root: Path = ROOT) -> dict[Path, dict[str, str]]:
         table = headline_table(json.loads(results.read_text()))
         out[root / "README.md"] = {"results": table}
         out[root / "docs" / "results.md"] = {"results": _rel_links(table, 1)}
+    tabletop = root / TABLETOP_JSON
+    if tabletop.exists():
+        out[root / "docs" / "tabletop.md"] = {"tabletop": tabletop_tables(json.loads(tabletop.read_text()))}
     bench = root / BENCHMARKS_JSON
     if bench.exists():
         out[root / "docs" / "benchmarks.md"] = {"benchmarks": benchmark_tables(json.loads(bench.read_text()))}

@@ -294,18 +294,18 @@ def _visit_order(marker: np.ndarray, start: int) -> list[int]:
 
 
 @pytest.mark.parametrize("relay_hops, relay_pads", [(CFG.relay_hops, CFG.relay_pads), (4, 5)])
-def test_relay_markers_form_one_cycle_and_the_target_is_hops_look_ups_away(relay_hops, relay_pads):
+def test_relay_chain_visits_new_pads_and_the_target_is_hops_look_ups_away(relay_hops, relay_pads):
     cfg = TabletopConfig(relay_hops=relay_hops, relay_pads=relay_pads)
     env, n = TabletopEnv(cfg), 240
-    hops = []
+    hops, cycles, back = [], 0, 0
     for seed in range(n):
         s = env.reset(seed, "relay")
         assert s.n_pads == relay_pads and 1 <= s.n_blocks <= 2 and len(set(s.pad_colour)) == relay_pads
         m = s.pad_marker
-        assert (m != np.arange(relay_pads)).all() and sorted(m) == list(range(relay_pads))
-        for p in range(relay_pads):             # one cycle: from any pad, every pad before a repeat
-            order = _visit_order(m, p)
-            assert len(order) == relay_pads and int(m[order[-1]]) == p
+        assert (m != np.arange(relay_pads)).all() and ((m >= 0) & (m < relay_pads)).all()
+        cycles += int(sorted(m) == list(range(relay_pads)) and
+                      len(_visit_order(m, 0)) == relay_pads)         # one cycle through all
+        back += int(sum(m == s.start) == 1 and m[s.target] == s.start)   # "names the start"
         path = relay_path(s)
         assert path[0] == s.start and len(path) == s.hops + 1
         assert all(path[i + 1] == m[path[i]] for i in range(s.hops))      # each hop reads a marker
@@ -314,6 +314,8 @@ def test_relay_markers_form_one_cycle_and_the_target_is_hops_look_ups_away(relay
         hops.append(s.hops)
     counts = np.bincount(hops)
     assert len(counts) == relay_hops + 1 and counts[0] == 0               # hops in 1..relay_hops
+    # the markers off the chain are random: the goal is rarely "the only pad naming the start"
+    assert cycles < n / 4 and back < n / 3, (cycles, back)
     assert counts[1:].min() > n / relay_hops / 2                          # each count well covered
     for f in FAMILIES:                          # no other family has markers or a hop chain
         if f != "relay":
@@ -345,25 +347,27 @@ def test_expert_relay_puts_the_block_on_the_target_pad_and_no_other(demos, noise
     assert {d.scenes[0].hops for d in ok} == set(range(1, CFG.relay_hops + 1))
 
 
-def test_imagined_hops_carry_the_block_over_each_pad_of_the_chain(demos):
+def test_imagined_hops_carry_the_block_over_each_pad_a_look_up_reads(demos):
+    """One imagined keyframe per look-up, over the pad it reads: the start pad, then every
+    pad reached but the last (which is the real carry keyframe's); the carry's yaw and grip."""
     for d in demos["relay"][:20]:
         scene = d.scenes[0]
         before = scene.copy()
         frames = imagined_hops(scene)
         assert len(frames) == scene.hops
         others = np.arange(scene.n_blocks) != scene.subject
-        for s, pad in zip(frames, relay_path(scene)[1:], strict=True):
+        path = relay_path(scene)
+        carry = d.scenes[int(d.keyframes[d.keyframe_names.index("carry")])]
+        for s, pad, nxt in zip(frames, path[:-1], path[1:], strict=True):
             assert np.allclose(s.gripper_pos, [*scene.pad_pos[pad], Z_TRAVEL])
+            assert scene.pad_marker[pad] == nxt                          # its marker: the next pad
             assert not s.gripper_open and s.held == scene.subject
             assert np.allclose(s.block_pos[scene.subject], s.gripper_pos)              # at the gripper
             assert np.array_equal(s.block_pos[others], scene.block_pos[others])
             assert np.array_equal(s.pad_marker, scene.pad_marker) and s.target == scene.target
-        assert np.allclose(frames[-1].gripper_pos[:2], scene.pad_pos[scene.target])
-        # the last is the real carry keyframe: the same state, image and block positions
-        carry = d.scenes[int(d.keyframes[d.keyframe_names.index("carry")])]
-        np.testing.assert_allclose(robot_state(frames[-1]), robot_state(carry), atol=1e-6)
-        np.testing.assert_allclose(frames[-1].block_pos, carry.block_pos, atol=1e-9)
-        assert np.array_equal(render(frames[-1], 32), render(carry, 32))
+            assert np.isclose(s.gripper_yaw, carry.gripper_yaw)
+        assert np.allclose(frames[0].gripper_pos[:2], scene.pad_pos[scene.start])
+        assert path[-1] == scene.target and np.allclose(carry.gripper_pos[:2], scene.pad_pos[scene.target])
         assert np.array_equal(scene.block_pos, before.block_pos) and scene.held == -1   # not changed
     with pytest.raises(ValueError, match="relay"):
         imagined_hops(TabletopEnv().reset(0, "pick_place"))

@@ -196,8 +196,11 @@ def test_palette_encoder_puts_each_relay_marker_in_the_marker_group_of_its_colou
         cloud = point_cloud(scene, n_points, seed=seed)
         tokens, per = enc(cloud, scene.gripper_pos), merged(cloud, scene.gripper_pos)
         on_marker = cloud[:, 2] == np.float32(MARKER_Z)
+        shown = [int(scene.pad_colour[scene.pad_marker[m]]) for m in range(scene.n_pads)]
         for m in range(scene.n_pads):
-            c = int(scene.pad_colour[scene.pad_marker[m]])
+            c = shown[m]
+            if shown.count(c) > 1:          # two markers of one colour share its group (tested below)
+                continue
             near = np.abs(cloud[:, :2] - scene.pad_pos[m]).max(1) <= MARKER_SIZE / 2 + 1e-6
             pts = cloud[on_marker & near]
             n, tok = len(pts), tokens[L * c + MARKER]
@@ -209,8 +212,12 @@ def test_palette_encoder_puts_each_relay_marker_in_the_marker_group_of_its_colou
             np.testing.assert_allclose(tok[9:12].numpy(), 4 * (pts[:, :3].mean(0) - scene.gripper_pos),
                                        atol=1e-5)
             assert torch.equal(per[c, 12 * MARKER:12 * MARKER + 12], tok[:12])
-        unnamed = [k for k in range(len(enc.refs)) if k not in scene.pad_colour]   # every pad is named
-        assert all(tokens[L * k + MARKER, 0] == 0 for k in unnamed)
+        unshown = [k for k in range(len(enc.refs)) if k not in shown]       # no marker of that colour
+        assert all(tokens[L * k + MARKER, 0] == 0 for k in unshown)
+        for c in {c for c in shown if shown.count(c) > 1}:                   # all their points, one group
+            n = int((on_marker & np.all(np.abs(cloud[:, 3:] - PALETTE[c]) < 1e-6, axis=1)).sum())
+            group = tokens[L * c + MARKER]
+            assert group[0] == 1 and group[1].item() == pytest.approx(n / 32)
 
 
 def test_object_tokens_put_each_colours_pad_marker_and_block_where_they_are():
@@ -253,9 +260,10 @@ def test_object_tokens_put_each_colours_pad_marker_and_block_where_they_are():
             for m, c in enumerate(scene.pad_colour.tolist()):
                 where(c, FLAT, scene.pad_pos[m], PAD_SIZE ** 2 / 12)
                 checked["pad"] += 1
-                if scene.pad_marker[m] >= 0:                         # relay: the marker on pad m
+                shown = scene.pad_colour[scene.pad_marker[scene.pad_marker >= 0]].tolist()
+                if scene.pad_marker[m] >= 0 and shown.count(scene.pad_colour[scene.pad_marker[m]]) == 1:
                     where(int(scene.pad_colour[scene.pad_marker[m]]), MARKER, scene.pad_pos[m],
-                          MARKER_SIZE ** 2 / 12)
+                          MARKER_SIZE ** 2 / 12)               # relay: the only marker of its colour
                     checked["marker"] += 1
             named = set(scene.pad_colour[scene.pad_marker[scene.pad_marker >= 0]].tolist())
             assert tok[:, 3 * MARKER].tolist() == [float(c in named) for c in range(P)]
@@ -472,6 +480,36 @@ def test_an_ungrounded_cloud_encoder_leaves_the_tokens_as_they_are():
     assert ex.inputs[2].data.shape == (colour.cloud_encoder.n_tokens, colour.feature_dims["pointcloud"])
 
 
+def test_local_hop_view_holds_the_hops_pad_its_marker_and_the_carried_block_only(task):
+    """``hop_view="local"`` (default): a hop keyframe's cloud is the gripper's close-up, so its
+    object tokens show exactly the hop's pad (flagged occupied), the marker on it (its pointer
+    names the next pad) and the carried block; ``hop_view="table"`` keeps the whole table."""
+    P, L = len(PALETTE), PaletteCloudEncoder.LEVELS
+    on, occ = slice(3 * L + 4 + P, 3 * L + 4 + 2 * P), 3 * L + 4 + 2 * P
+    pad_p, mark_p, block_p = 0, 3, 6                                   # the levels' present flags
+    assert task.cfg.hop_view == "local"
+    table = Tabletop(**TINY_TASK, hop_view="table")
+    env, n = TabletopEnv(task.sim_config), 0
+    for seed in range(30):
+        scene = env.reset(seed, "relay")
+        for s in imagined_hops(scene):
+            here = int(np.abs(s.pad_pos - s.gripper_pos[:2]).max(1).argmin())
+            c, nxt = int(s.pad_colour[here]), int(s.pad_colour[s.pad_marker[here]])
+            tok = task._encode_raw(task.observe_hop(s, seed)).cloud
+            assert tok[:, pad_p].nonzero().flatten().tolist() == [c], seed
+            assert tok[:, mark_p].nonzero().flatten().tolist() == [nxt], seed
+            assert tok[:, block_p].nonzero().flatten().tolist() == [int(s.block_colour[s.subject])]
+            assert tok[:, on].nonzero().tolist() == [[c, nxt]] and tok[:, occ].tolist() == \
+                [float(k == c) for k in range(P)], seed
+            whole = table._encode_raw(table.observe_hop(s, seed)).cloud
+            assert torch.equal(whole, table._encode_raw(table.observe(s, seed)).cloud)
+            assert whole[:, pad_p].sum() == scene.n_pads
+            n += 1
+    assert n >= 30
+    with pytest.raises(ValueError, match="hop_view"):
+        TabletopTaskConfig(hop_view="wrist")
+
+
 def test_relay_examples_think_through_every_hop_until_the_release(task):
     """Before the release, a relay chain starts with one step per hop (the imagined keyframe
     with the block over that hop's pad, ``hop_modalities``), then the next real keyframe's
@@ -488,8 +526,8 @@ def test_relay_examples_think_through_every_hop_until_the_release(task):
             assert torch.equal(f.state, task.encode(task.observe(s, demo.seed)).state)
         names = demo.keyframe_names
         release, carry = (int(demo.keyframes[names.index(n)]) for n in ("release", "carry"))
-        carry_state = task.encode(task.observe(demo.scenes[carry], demo.seed)).state
-        assert torch.allclose(frames[-1].state, carry_state, atol=1e-5)     # the last hop is the carry
+        start = task.encode(task.observe(imagined_hops(first)[0], demo.seed)).state
+        assert torch.equal(frames[0].state, start) and carry > 0         # the first reads the start pad
         for tau0 in range(demo.T):
             ex = task.example_from_demo(demo, tau0, 1, 0, hops=frames)
             assert ex.meta["hops"] == h
@@ -557,7 +595,8 @@ def test_tasks_with_the_same_data_share_demos_and_encoded_frames(task):
     task.batch(0, 4, seed=0)
     assert direct._encoded is task._encoded and len(task._encoded) > 0
     ex = direct.batch(0, 4, seed=0)[0]
-    d, t = next((i, ex.meta["tau"]) for i, dm in enumerate(task.demos) if dm.seed == ex.meta["seed"])
+    d, t = next((i, ex.meta["tau"]) for i, dm in enumerate(task.demos)
+                if dm.seed == ex.meta["seed"] and dm.family == ex.meta["family"])  # seeds repeat per family
     x_cloud = task.ground(task._demo_encoded(d, t).cloud, task.demos[d].instruction)
     assert torch.equal(ex.inputs[2].data, x_cloud)                          # decision time x
     other = Tabletop(**{**TINY_TASK, "demo_seed": 3})
@@ -571,6 +610,20 @@ def test_batches_are_pure_functions_of_seed_and_step(task):
                for x, y in zip(a, b, strict=True))
     assert [x.meta for x in task.batch(6, 6, seed=1)] != [x.meta for x in a]
     assert [x.meta for x in task.batch(5, 6, seed=2)] != [x.meta for x in a]
+
+
+def test_batches_draw_families_by_their_weights(task):
+    """``family_weights`` (default: relay twice the others) sets each family's share of a
+    training batch; a zero weight leaves the family out."""
+    assert task.cfg.family_weights == tuple(2.0 if f == "relay" else 1.0 for f in task.cfg.families)
+    counts = Counter(ex.meta["family"] for s in range(40) for ex in task.batch(s, 64, seed=0))
+    n, w = sum(counts.values()), np.array(task.cfg.family_weights) / sum(task.cfg.family_weights)
+    for f, share in zip(task.cfg.families, w, strict=True):     # 2560 draws: 4 sigma is under 0.04
+        assert abs(counts[f] / n - share) < 4 * np.sqrt(share * (1 - share) / n), (f, counts)
+    only = Tabletop(**{**TINY_TASK, "family_weights": [0.0, 0.0, 1.0]})
+    assert {ex.meta["family"] for ex in only.batch(0, 32, seed=0)} == {"relay"}
+    with pytest.raises(ValueError, match="family_weights"):
+        TabletopTaskConfig(family_weights=(1.0, 1.0))
 
 
 def test_held_out_scenes_never_meet_training_scenes(task):

@@ -1,4 +1,4 @@
-"""The ``tabletop`` VLA toy of SPEC §4: a kinematic tabletop, a scripted expert, observations.
+"""The ``tabletop`` VLA toy (docs/design.md#toy-tasks): a kinematic tabletop, a scripted expert, observations.
 
 - :mod:`.scene`    world constants, colours and :class:`Scene`;
 - :mod:`.families` the task families: scene sampling, :func:`instruction`, :func:`success`;

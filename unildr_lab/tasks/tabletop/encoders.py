@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from .observe import STATE_DIM
@@ -144,8 +145,9 @@ class PaletteCloudEncoder:
 
     ``objects=True`` (the task's default): one token per palette colour c (P, 3 * 3 + 4 + 2P + 1):
     ``[present, x, y]`` of its pad, its marker and its block, the block's mean z and rel xyz,
-    the one-hot colour, then two relations read off the scene: which colour's marker lies on
-    c's pad (one-hot, the relay pointer) and whether a block is over c's pad. One relay hop is
+    the one-hot colour, then two relations read off the scene: which colours' markers lie on
+    c's pad (one-hot, the relay pointer; read off the marker points, so markers of one colour
+    on two pads are each seen on their own pad) and whether a block is over c's pad. One relay hop is
     then one pointer step, as in pointer-chase, and an imagined hop keyframe names its pad.
     """
 
@@ -207,10 +209,14 @@ class PaletteCloudEncoder:
             xy = f[:, :, [0, 2, 3]].reshape(P, 3 * L)                                     # (P, 3L)
             # relations a semantic encoder reads off the scene: which colour's marker lies on
             # each pad (the relay pointer), and whether a block is over the pad
-            pad, mark, block = f[:, 0, [2, 3]], f[:, 1, [2, 3]], f[:, 2, [2, 3]]          # (P, 2) each
-            has_pad, has_mark, has_block = f[:, 0, 0] > 0, f[:, 1, 0] > 0, f[:, 2, 0] > 0   # (P,) each
+            pad, block = f[:, 0, [2, 3]], f[:, 2, [2, 3]]                                # (P, 2) each
+            has_pad, has_block = f[:, 0, 0] > 0, f[:, 2, 0] > 0                            # (P,) each
             inside = lambda q: (q[None] - pad[:, None]).abs().amax(-1) <= PAD_SIZE / 2  # noqa: E731
-            marker_on = (inside(mark) & has_mark[None] & has_pad[:, None]).float()     # (P pads, P markers)
+            # read off the marker *points* (not the marker groups' means: two pads may carry
+            # markers of one colour, whose points then share a group)
+            mk = (level == 1) & (colour < P)                                             # (N,)
+            on = inside(xyz[mk, :2]) & has_pad[:, None]                                  # (P pads, N_m)
+            marker_on = (on.float() @ F.one_hot(colour[mk], P).float() > 0).float()      # (P pads, P colours)
             occupied = (inside(block) & has_block[None]).any(1) & has_pad             # (P,)
             return torch.cat((xy, f[:, 2, 4:5], f[:, 2, 9:12], torch.eye(P), marker_on,
                               occupied.float()[:, None]), dim=1)                         # (P, 3L+4+2P+1)

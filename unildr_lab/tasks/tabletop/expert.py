@@ -8,8 +8,9 @@ Keyframes (gripper pose + grip state to reach), by family:
   ``lower`` (block just above its resting height) -> ``release`` (open) -> ``retreat`` (up);
 
 ``relay`` also has *imagined* keyframes (:func:`imagined_hops`): the scene as it would look
-with the block carried over each hop's pad, one per hop. They are never executed; they are
-the teacher steps of the look-ups (see :mod:`.task`).
+with the block carried over the pad each look-up reads (the start pad, then every pad reached
+but the last), one per hop. They are never executed; they are the teacher steps of the
+look-ups (see :mod:`.task`).
 
 Between keyframes the gripper moves in a straight line at constant speed, with the
 fewest steps that keep every axis within ``max_step`` and the yaw within
@@ -121,14 +122,18 @@ def plan_keyframes(scene: Scene) -> list[Keyframe]:
 
 
 def imagined_hops(scene: Scene) -> list[Scene]:
-    """The imagined keyframes of a ``relay`` scene, one per hop: copies of ``scene`` with the
-    gripper closed at travel height over the hop's pad, carrying the subject block (every
-    other block where it is in ``scene``). The last is the pose of the real ``carry``: the
-    gripper also has the keyframes' yaw (not the initial one), and the block is marked grasped."""
+    """The imagined keyframes of a ``relay`` scene, one per look-up: copies of ``scene`` with
+    the gripper closed at travel height over the pad whose marker that look-up reads (the
+    start pad first, then each pad reached but the last), carrying the subject block (every
+    other block where it is in ``scene``; the gripper has the ``carry`` keyframe's yaw and the
+    block is marked grasped). Keyframe j thus holds the pad look-up j starts from and, in its
+    marker, the pad it reaches: each thought block does one look-up, as a pointer-chase step
+    holds its cell and where the cell's pointer goes. The pad the last look-up reaches is the
+    real ``carry`` keyframe's, which the chain's keyframe steps then hold."""
     path = relay_path(scene)
     yaw = next(f.yaw for f in plan_keyframes(scene) if f.name == "carry")
     out = []
-    for pad in path[1:]:
+    for pad in path[:-1]:
         s = scene.copy()
         s.gripper_pos = np.array([*scene.pad_pos[pad], Z_TRAVEL])
         s.gripper_yaw = yaw

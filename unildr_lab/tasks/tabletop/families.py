@@ -15,11 +15,12 @@ family         instruction                                  success
 =============  ===========================================  ======================================
 
 ``relay`` is the look-up family, the physical analogue of ``pointer-chase``: every pad carries
-a marker, a thin plate in the colour of another pad (the pads' markers form one cycle, so
-every hop count up to ``n_pads - 1`` reaches a new pad). One hop reads the marker lying on
-the current pad and moves to the pad of that colour; the destination is ``hops`` such
-look-ups away from the start pad, and no single one of them can be read off the scene
-before the previous one is done.
+a marker, a thin plate in the colour of another pad (along the chain from the start pad each
+hop reaches a new pad; every other marker names a random other pad). One hop reads the marker
+lying on the current pad and moves to the pad of that colour; the destination is ``hops``
+such look-ups away from the start pad, and no single one of them can be read off the scene
+before the previous one is done. With 5 pads and up to 3 hops, no shortcut needs fewer
+look-ups than the hops (with 4 pads in one cycle, 3 hops forward were 1 back).
 
 "Inside a pad" means the block centre lies within the pad square. Instructions use
 only :data:`WORDS` and are split on single spaces, so a word-level vocabulary covers them.
@@ -157,13 +158,15 @@ def _sample_points(rng, n, existing, min_dist, tries=200):
     return np.array(out).reshape(-1, 2)
 
 
-def sample_scene(rng: np.random.Generator, family: str, max_hops: int = 3, relay_pads: int = 4) -> Scene:
+def sample_scene(rng: np.random.Generator, family: str, max_hops: int = 3, relay_pads: int = 5) -> Scene:
     """A random initial scene of ``family``: no block starts on a pad or on another block.
 
     Block colours are distinct, pad colours are distinct. The gripper starts open, high
     above the table (z in [0.2, 0.3]) with a small random yaw. ``relay`` scenes have
-    ``relay_pads`` pads whose markers form one random cycle, 1-2 blocks, and a hop count
-    uniform in ``1..max_hops``.
+    ``relay_pads`` pads, 1-2 blocks and a hop count uniform in ``1..max_hops``; the markers
+    along the chain from the start visit ``hops + 1`` distinct pads, every other marker names a
+    random other pad (no cycle, so the goal cannot be read off as "the pad whose marker names
+    the start", a single look-up backwards).
     """
     if family not in FAMILIES:
         raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES}")
@@ -201,13 +204,12 @@ def sample_scene(rng: np.random.Generator, family: str, max_hops: int = 3, relay
         elif family == "sort":
             subject = target = -1
         elif family == "relay":
-            cycle = rng.permutation(relay_pads)                  # one cycle through every pad
-            marker = np.empty(relay_pads, dtype=np.int64)
-            marker[cycle] = np.roll(cycle, -1)
-            start, hops = int(rng.integers(relay_pads)), int(rng.integers(1, max_hops + 1))
-            target = start
-            for _ in range(hops):
-                target = int(marker[target])
+            hops = int(rng.integers(1, max_hops + 1))
+            path = rng.permutation(relay_pads)[: hops + 1]      # start, hop 1, ..., target
+            marker = np.array([int(rng.choice([q for q in range(relay_pads) if q != p]))
+                               for p in range(relay_pads)], dtype=np.int64)   # any other pad
+            marker[path[:-1]] = path[1:]                         # the chain: a new pad each hop
+            start, target = int(path[0]), int(path[-1])
         else:
             target = int(rng.integers(len(pads)))
         gripper = np.array([*rng.uniform(0.2, 0.8, size=2), rng.uniform(0.2, 0.3)])  # (3,)

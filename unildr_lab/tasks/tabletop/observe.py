@@ -246,6 +246,18 @@ def point_cloud(scene: Scene, n_points: int = 256, seed: int = 0) -> np.ndarray:
     return cloud[rng.permutation(n_points)]
 
 
+def local_cloud(scene: Scene, n_points: int = 256, seed: int = 0, half: float = PAD_SIZE / 2) -> np.ndarray:
+    """The gripper's close-up view: the points of :func:`point_cloud` (sampled at four times
+    ``n_points``, so the close-up is as densely sampled as a wrist camera would see it) whose xy
+    lie within ``half`` of the grasp point's, ``(n, 6)`` float32.
+
+    Over a pad it holds that pad, the marker lying on it and whatever the gripper carries, and
+    nothing else: what the scene *there* says, without the rest of the table."""
+    cloud = point_cloud(scene, 4 * n_points, seed)
+    near = (np.abs(cloud[:, :2] - scene.gripper_pos[:2]) <= half).all(1)
+    return cloud[near]
+
+
 def robot_state(scene: Scene) -> np.ndarray:
     """Proprioception ``(8,)`` float32:
     ``[x, y, z, sin yaw, cos yaw, open, holding, clearance]``.

@@ -3,7 +3,7 @@
 :class:`Policy` turns observations into actions for a batch of environments:
 
 - the **latent policy** (``cfg.reasoning``): every ``reason_every`` decisions (paper: 4) it
-  encodes the observation and generates the chain ``[x; z_1..z_K]`` (SPEC §3.3; with an
+  encodes the observation and generates the chain ``[x; z_1..z_K]`` (docs/design.md#inference; with an
   intervention the chain is changed and the prefix rebuilt from it, App. B.4); each
   decision then decodes an action chunk from that cached prefix, reading the current robot
   state as output context, and executes its first action (no chunking, as the paper's timing);
@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 from ...chain import Example, Piece
 from ...interventions import INTERVENTIONS, intervene
 from ...sampler import decode_output, generate_chain, start_prefix
+from ...seeds import HELD_OUT_SEED
 from .families import instruction, success
 from .scene import Scene
 from .sim import ACTION_DIM, TabletopEnv
@@ -256,7 +257,7 @@ def control_rate(model, task, seed: int = 0, warmup: int = 20, decisions: int = 
     return ControlRate(decisions / timed, decisions, timed, updates)
 
 
-def evaluate_rollouts(model, task, n: int = 100, data_seed: int = 10_000, intervention: str = "intact",
+def evaluate_rollouts(model, task, n: int = 100, data_seed: int = HELD_OUT_SEED, intervention: str = "intact",
                       progress: bool = False, batch_size: int = 100, timing: bool = True,
                       timed_decisions: int = 160) -> dict:
     """Success of ``n`` held-out rollouts (families in turn) and the control rate.

@@ -1,6 +1,6 @@
 """The state of the kinematic tabletop: world constants, the colour palette and :class:`Scene`.
 
-World (SPEC §4, ``tabletop``): the table is the square ``[0, 1] x [0, 1]`` at
+World (docs/design.md#toy-tasks, ``tabletop``): the table is the square ``[0, 1] x [0, 1]`` at
 ``z = 0``. Cube blocks of side :data:`BLOCK_SIZE` and flat square target pads
 of side :data:`PAD_SIZE` lie on it. A parallel gripper is described by its
 *grasp point* (the point between the fingertips), a yaw about the vertical

@@ -76,13 +76,14 @@ class TabletopConfig:
                    a few reasoning updates long and a rollout batch is quick.
     max_yaw_step:  largest yaw change per step (radians).
     relay_hops:    ``relay`` hop counts are drawn uniformly from ``1..relay_hops``.
-    relay_pads:    pads of a ``relay`` scene (> relay_hops: every hop reaches a new pad).
+    relay_pads:    pads of a ``relay`` scene (> relay_hops: every hop reaches a new pad; 5 for
+                   3 hops, so the look-ups cannot be cut short, :func:`.families.sample_scene`).
     """
 
     max_step: float = 0.1
     max_yaw_step: float = 0.3
     relay_hops: int = 3
-    relay_pads: int = 4
+    relay_pads: int = 5
 
     def __post_init__(self):
         if not 1 <= self.relay_hops < self.relay_pads <= 6 or self.relay_hops > 5:

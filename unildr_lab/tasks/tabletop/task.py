@@ -15,9 +15,11 @@ tau0::
 
 so a chain generated at tau0 serves the decisions tau0 .. tau0 + r - 1, each reading the
 current robot state. The hop steps (``relay`` only, until the block is released) are the
-look-ups: hop j is the scene imagined with the block carried over the pad j marker look-ups
-from the start (:func:`.expert.imagined_hops`). With ``observation="decision"`` x is taken at
-tau instead (the ``direct`` baseline re-encodes the observation at every decision).
+look-ups: hop j is the scene imagined with the block carried over the pad that look-up j
+reads (j - 1 look-ups from the start pad; :func:`.expert.imagined_hops`), seen close up
+(``hop_view``): that pad and, in its marker, the pad look-up j reaches. With
+``observation="decision"`` x is taken at tau instead (the ``direct`` baseline re-encodes the
+observation at every decision).
 
 **Actions are target poses.** The model's 7-D action ``(x, y, z, roll, pitch, yaw, grip)`` is
 the end-effector pose the robot should head for (the pose of the keyframe whose segment the
@@ -67,6 +69,7 @@ import torch
 from torch import Tensor
 
 from ...chain import Example, Piece, Step
+from ...seeds import HELD_OUT_SEED
 from ...vocab import Vocab
 from .encoders import (
     FrozenCloudEncoder,
@@ -77,7 +80,7 @@ from .encoders import (
 )
 from .expert import Demo, imagined_hops, make_demos, run_expert
 from .families import WORDS, roles
-from .observe import STATE_DIM, point_cloud, render, robot_state
+from .observe import STATE_DIM, local_cloud, point_cloud, render, robot_state
 from .scene import FAMILIES, Scene
 from .sim import ACTION_DIM, TabletopConfig, TabletopEnv
 
@@ -85,6 +88,7 @@ TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training 
 EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
 _DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = seed * stride + i
 OBSERVATIONS = ("reasoning", "decision")
+HOP_VIEWS = ("local", "table")
 STATS_DEMO_SEED, STATS_DEMOS = 424_242, 3          # the fixed sample the standardisers are fitted on
 _STANDARDISERS: dict[tuple, dict[str, Standardiser]] = {}   # fitted once per encoder config
 _TRAINING_DATA: dict[tuple, tuple] = {}     # (demos, pairs, encoded frames) per data config, see demos
@@ -121,6 +125,13 @@ class TabletopTaskConfig:
                        before the next real keyframe's, while the block is not yet released).
                        The point cloud (default) says which pad the block is over, so a hop
                        step holds the look-up's result as an object, not only as a position.
+    hop_view:          the point cloud of a hop keyframe: "local" (default; the gripper's
+                       close-up, :func:`.observe.local_cloud`: the hop's pad, the marker on
+                       it and the carried block, nothing else) or "table" (the whole table,
+                       as the real keyframes). Seen whole, a hop keyframe differs from the
+                       scene in x by one block's position, a small part of its thought block
+                       that the generator's error swamps; the close-up *is* the look-up's
+                       result (this pad, and the colour its marker names next).
     action_horizon:    H, actions per chunk.
     ratios:            reasoning-to-action ratios r mixed in training (delta in [0, r)).
     reason_every:      one reasoning update per this many decisions at evaluation (paper: 4).
@@ -132,6 +143,11 @@ class TabletopTaskConfig:
                        so continuation targets are learnable (see DESIGN NOTES).
     action_scale, action_offset:  a_n = (a - offset) / scale, per action dimension.
     max_steps:         rollout step limit per family (same order as ``families``).
+    family_weights:    share of each family in a training batch (same order; normalised;
+                       default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
+                       the others' share: its look-ups are keyed by computed
+                       values, which sit on a long plateau before they are learned (as in
+                       pointer-chase), while the other families need only control.
     """
 
     families: tuple[str, ...] = ("pick_place", "stack", "relay")
@@ -148,6 +164,7 @@ class TabletopTaskConfig:
     encoder_seed: int = 1234
     step_order: tuple[str, ...] = ("state", "pointcloud", "image")
     hop_modalities: tuple[str, ...] = ("pointcloud",)
+    hop_view: str = "local"
     action_horizon: int = 4
     ratios: tuple[int, ...] = (1, 2, 4)
     reason_every: int = 4
@@ -156,6 +173,7 @@ class TabletopTaskConfig:
     action_scale: tuple[float, ...] = (0.25, 0.25, 0.1, 1.0, 1.0, 0.5, 0.5)
     action_offset: tuple[float, ...] = (0.5, 0.5, 0.15, 0.0, 0.0, 0.0, 0.5)
     max_steps: tuple[int, ...] = (40, 40, 40)
+    family_weights: tuple[float, ...] | None = None
 
     def __post_init__(self):
         self.families = tuple(self.families)
@@ -165,12 +183,21 @@ class TabletopTaskConfig:
                 or len(set(self.hop_modalities)) != len(self.hop_modalities):
             raise ValueError(f"hop_modalities must be distinct modalities among image, pointcloud and "
                              f"state, got {self.hop_modalities}")
+        if self.hop_view not in HOP_VIEWS:
+            raise ValueError(f"hop_view must be one of {HOP_VIEWS}, got {self.hop_view!r}")
         if sorted(self.step_order) != ["image", "pointcloud", "state"]:
             raise ValueError(f"step_order must order image, pointcloud and state, got {self.step_order}")
         self.ratios = tuple(int(r) for r in self.ratios)
         self.action_scale = tuple(float(s) for s in self.action_scale)
         self.action_offset = tuple(float(s) for s in self.action_offset)
         self.max_steps = tuple(int(s) for s in self.max_steps)
+        if self.family_weights is None:
+            self.family_weights = tuple(2.0 if f == "relay" else 1.0 for f in self.families)
+        self.family_weights = tuple(float(w) for w in self.family_weights)
+        if len(self.family_weights) != len(self.families) or min(self.family_weights) < 0 \
+                or sum(self.family_weights) <= 0:
+            raise ValueError(f"family_weights needs one non-negative weight per family "
+                             f"({len(self.families)}), not all zero, got {self.family_weights}")
         if not self.families or any(f not in FAMILIES for f in self.families):
             raise ValueError(f"families must be a non-empty subset of {FAMILIES}, got {self.families}")
         if len(set(self.families)) != len(self.families):
@@ -280,12 +307,14 @@ class Tabletop:
         self._offset = torch.tensor(c.action_offset)                      # (7,)
         self._demos: list[Demo] | None = None
         self._pairs: np.ndarray | None = None                             # (P, 2) demo, tau0
+        self._by_family: list[np.ndarray] | None = None                   # rows of _pairs per family
         self._encoded: dict[tuple[int, int], Encoded] = {}
         self._instr: dict[str, Tensor] = {}
         self.standardisers: dict[str, Standardiser] | None = None
         key = (c.families, c.image_size, c.patch, c.image_width, c.cloud_points, c.cloud_grid,
                c.cloud_encoder, c.cloud_width, c.encoder_seed)
-        self._data_key = (*key, c.standardise, c.demos_per_family, c.demo_seed, c.demo_noise)
+        self._data_key = (*key, c.standardise, c.demos_per_family, c.demo_seed, c.demo_noise,
+                          c.hop_view)
         if c.standardise:
             if key not in _STANDARDISERS:
                 _STANDARDISERS[key] = self._fit_standardisers()
@@ -461,7 +490,16 @@ class Tabletop:
         initial scene, so the same at every tau0; empty for other families)."""
         if demo.family != "relay":
             return []
-        return [self.encode(self.observe(s, demo.seed)) for s in imagined_hops(demo.scenes[0])]
+        return [self.encode(self.observe_hop(s, demo.seed)) for s in imagined_hops(demo.scenes[0])]
+
+    def observe_hop(self, scene: Scene, seed: int) -> Observation:
+        """An imagined hop keyframe as its teacher steps see it: :meth:`observe`, with the
+        gripper's close-up cloud for ``hop_view="local"`` (see :class:`TabletopTaskConfig`)."""
+        obs = self.observe(scene, seed)
+        if self.cfg.hop_view == "table":
+            return obs
+        cloud = local_cloud(scene, self.cfg.cloud_points, cloud_seed(seed, scene.t))
+        return Observation(obs.image, cloud, obs.state)
 
     def example_from_demo(self, demo: Demo, tau0: int, ratio: int, delta: int,
                           encoded=None, hops=None, targets=None) -> Example:
@@ -502,11 +540,17 @@ class Tabletop:
                        output_context=[Piece("state", e_tau.state)])
 
     def batch(self, step: int, batch_size: int, seed: int) -> list[Example]:
-        """Training batch number ``step``: (demo, tau0) pairs uniform over every demo step,
-        a ratio from ``cfg.ratios`` and delta in [0, r); a pure function of (seed, step)."""
+        """Training batch number ``step``: a family per example by ``cfg.family_weights``,
+        then a (demo, tau0) pair uniform over that family's demo steps, a ratio from
+        ``cfg.ratios`` and delta in [0, r); a pure function of (seed, step)."""
         demos = self.demos
         rng = np.random.default_rng((TRAIN_STREAM, seed, step))
-        rows = self._pairs[rng.integers(len(self._pairs), size=batch_size)]  # (B, 2)
+        if self._by_family is None:
+            fam = np.array([self.cfg.families.index(demos[d].family) for d in self._pairs[:, 0]])
+            self._by_family = [np.flatnonzero(fam == f) for f in range(len(self.cfg.families))]
+        w = np.array(self.cfg.family_weights) * np.array([len(r) > 0 for r in self._by_family])
+        fams = rng.choice(len(w), size=batch_size, p=w / w.sum())                       # (B,)
+        rows = self._pairs[[r[rng.integers(len(r))] for r in (self._by_family[f] for f in fams)]]
         out = []
         for d, tau0 in rows.tolist():
             r = int(rng.choice(self.cfg.ratios))
@@ -556,7 +600,7 @@ class Tabletop:
         fams = [self.cfg.families[i % len(self.cfg.families)] for i in range(n)]
         return [eval_scene_seed(data_seed, i) for i in range(n)], fams
 
-    def evaluate(self, model, n: int = 100, data_seed: int = 10_000, intervention: str = "intact",
+    def evaluate(self, model, n: int = 100, data_seed: int = HELD_OUT_SEED, intervention: str = "intact",
                  progress: bool = False, batch_size: int = 100, timing: bool = True,
                  timed_decisions: int = 160) -> dict:
         """Closed-loop success of ``n`` held-out rollouts and the control rate; see
