@@ -35,11 +35,12 @@ from unildr_lab.chain import Example, Step
 from unildr_lab.runs import load_run
 from unildr_lab.sampler import _sample_block, decode, generate, generate_chain, start_prefix
 from unildr_lab.seeds import HELD_OUT_SEED
+from unildr_lab.tasks.tabletop.config import eval_scene_seed
 from unildr_lab.tasks.tabletop.expert import imagined_hops, run_expert
 from unildr_lab.tasks.tabletop.families import relay_path
 from unildr_lab.tasks.tabletop.scene import PAD_SIZE
 from unildr_lab.tasks.tabletop.sim import TabletopEnv
-from unildr_lab.tasks.tabletop.task import _features, eval_scene_seed
+from unildr_lab.tasks.tabletop.task import _features
 
 
 def _xy_error(task, actions: torch.Tensor, ex) -> np.ndarray:

@@ -13,7 +13,6 @@ PKG = Path(__file__).resolve().parents[1] / "unildr_lab"
 MAX_LINES = 400
 # modules over MAX_LINES, each with why it may be for now (owners: split when next touched)
 LONG_OK = {
-    "unildr_lab.tasks.tabletop.task": "the tabletop toy, being redesigned (issue 20)",
     "unildr_lab.datasets.zebra_cot": "the Zebra-CoT loader: one reader of one file layout",
 }
 # import circles still to remove, each with where it comes from (owners: remove, then delete here)

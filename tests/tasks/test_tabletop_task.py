@@ -31,9 +31,9 @@ from unildr_lab.tasks.tabletop import (
     rollout,
     success,
 )
-from unildr_lab.tasks.tabletop.expert import imagined_hops
+from unildr_lab.tasks.tabletop.config import EVAL_SCENE_BASE, eval_scene_seed
+from unildr_lab.tasks.tabletop.expert import imagined_hops, pose_targets
 from unildr_lab.tasks.tabletop.scene import HALF, MARKER_SIZE, MARKER_Z, PAD_SIZE
-from unildr_lab.tasks.tabletop.task import EVAL_SCENE_BASE, eval_scene_seed, pose_targets
 
 FAMILIES_DEFAULT = TabletopTaskConfig().families          # the task's default families
 TINY_MODEL = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2, ode_steps=2,

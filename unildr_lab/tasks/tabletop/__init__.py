@@ -6,10 +6,12 @@
 - :mod:`.expert`   keyframe planning and :func:`make_demos`;
 - :mod:`.observe`  :func:`render`, :func:`point_cloud`, :func:`robot_state`;
 - :mod:`.encoders` the frozen image / point-cloud / state encoders;
+- :mod:`.config`   :class:`TabletopTaskConfig`, :class:`Observation`, :class:`Encoded`;
 - :mod:`.task`     :class:`Tabletop`: the kit's task object (examples, presets, evaluation);
 - :mod:`.rollout`  :class:`Policy`, :func:`rollout`, :func:`control_rate`.
 """
 
+from .config import Encoded, Observation, TabletopTaskConfig
 from .encoders import FrozenCloudEncoder, FrozenImageEncoder, PaletteCloudEncoder, encode_state
 from .expert import Demo, Keyframe, make_demos, plan_keyframes, run_expert
 from .families import WORDS, instruction, success
@@ -17,7 +19,7 @@ from .observe import STATE_DIM, point_cloud, render, robot_state
 from .rollout import ControlRate, Episode, Policy, Rollout, control_rate, evaluate_rollouts, rollout
 from .scene import BLOCK_SIZE, COLOURS, FAMILIES, PAD_SIZE, PALETTE, Scene
 from .sim import ACTION_DIM, TabletopConfig, TabletopEnv, clip_action
-from .task import Encoded, Observation, Tabletop, TabletopTaskConfig
+from .task import Tabletop
 
 __all__ = [
     "ACTION_DIM",

@@ -36,7 +36,7 @@ import numpy as np
 
 from .families import relay_path
 from .scene import FAMILIES, HALF, Scene, wrap_angle
-from .sim import TabletopConfig, TabletopEnv, instruction, success
+from .sim import ACTION_DIM, TabletopConfig, TabletopEnv, instruction, success
 
 Z_TRAVEL = 0.22  # grasp-point height for moves: a carried block clears a two-block stack
 PLACE_DROP = 0.004  # a placed block is released this far above its resting height
@@ -224,3 +224,34 @@ def make_demos(
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
     env = TabletopEnv(config)
     return [run_expert(env, seed * 1_000_003 + i, family, noise) for i in range(n)]
+
+def pose_actions(poses: np.ndarray, states: np.ndarray, config: TabletopConfig) -> np.ndarray:
+    """Target poses (B, 7) and robot states (B, 8) -> the simulator's delta actions (B, 7) float64:
+    the expert's rule (:func:`segment_actions`): a straight line to the target in the fewest
+    steps within the step limits, the grip open iff the pose's grip > 0.5; a step that changes
+    the grip does it in place, as the expert's grasp and release keyframes do (closing while
+    moving would close somewhere the policy did not aim at)."""
+    poses, states = np.asarray(poses, np.float64), np.asarray(states, np.float64)
+    d = poses[:, :3] - states[:, :3]                                                 # (B, 3)
+    dyaw = (poses[:, 5] - np.arctan2(states[:, 3], states[:, 4]) + np.pi) % (2 * np.pi) - np.pi
+    n = np.ceil(np.maximum.reduce([np.abs(d).max(1) / (config.max_step * 0.999),
+                                   np.abs(dyaw) / (config.max_yaw_step * 0.999),
+                                   np.ones(len(d))]))                               # (B,)
+    out = np.zeros((len(d), ACTION_DIM))
+    out[:, :3] = d / n[:, None]
+    out[:, 5] = dyaw / n
+    out[:, 6] = (poses[:, 6] > 0.5).astype(np.float64)
+    out[out[:, 6] != states[:, 5], :6] = 0.0                     # state[5]: the gripper is open
+    return out
+
+
+def pose_targets(demo: Demo) -> np.ndarray:
+    """(T, 7) float32: the target pose of each step of ``demo``, ``(x, y, z, 0, 0, yaw, open)``
+    of the keyframe its segment ends at (step t moves ``scenes[t]`` towards
+    ``scenes[keyframes[j]]``, j the first keyframe after t)."""
+    j = np.searchsorted(demo.keyframes, np.arange(demo.T), side="right")                 # (T,)
+    out = np.zeros((demo.T, ACTION_DIM), dtype=np.float32)
+    for t, k in enumerate(demo.keyframes[np.minimum(j, len(demo.keyframes) - 1)]):
+        s = demo.scenes[int(k)]
+        out[t, :3], out[t, 5], out[t, 6] = s.gripper_pos, s.gripper_yaw, float(s.gripper_open)
+    return out

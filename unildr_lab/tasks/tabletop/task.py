@@ -33,36 +33,13 @@ expert's action exactly. Poses are normalised per dimension, ``a_n = (a - offset
 Glossary: ``tau0`` reasoning time, ``tau`` decision time, ``r`` = ``ratio``, ``H`` =
 ``action_horizon``, ``k`` keyframe index into ``demo.scenes``.
 
-Design notes (why the task looks as it does; ``docs/tabletop.md`` has the measurements):
-
-- Target poses instead of delta actions: a delta policy must get every step's direction right
-  and its errors accumulate; a target pose is read off the scene (where the block or pad is)
-  and a wrong decision is corrected by the next one.
-- The point cloud is encoded by the *semantic* :class:`.encoders.PaletteCloudEncoder` in its
-  ``objects`` form: one token per palette colour, holding the positions of that colour's pad,
-  marker and block (a stand-in for a pretrained encoder that separates objects), and
-  :meth:`Tabletop.ground` flags the tokens the instruction names (a stand-in for a pretrained
-  VLM's grounding of words). What is left to learn is control and the relay look-ups.
-- ``standardise=True``: raw, the frozen encoders' outputs vary little across scenes, and a
-  continuation target of so little variance is never learned (the model predicts the mean).
-- x puts the instruction first: x is read causally, and every observation token can then read
-  which block and which pad the instruction names.
-- The next keyframe's steps are ``state, point cloud, image`` (``step_order``): the state block
-  carries the subgoal pose the action stream needs most.
-- The training demos are perturbed (DART, ``demo_noise``): on the expert's own path only, a
-  policy that drifts off it never sees how to come back.
-- Thought blocks of one token (``n_query=1``) and one image token (``patch`` = image size):
-  every token is paid for in all three packed passes, and one keyframe step needs one token.
-- ``flow_prediction="clean"`` for the thought blocks: the generator learns the keyframe blocks
-  faster than with the velocity head (``experiments/tabletop_diagnose.py`` prints its errors).
-- ``ode_steps=3`` for the thought blocks (the action head keeps 10), so that one reasoning
-  update every four decisions does not cost control rate; ``diffusion_samples=4`` noisy draws
-  of every thought block per diffusion pass (:func:`unildr_lab.masks.diffusion_mask`).
+Why the task looks as it does (target poses, object tokens and grounding, standardised
+features, the close-up hop keyframes, the presets): ``docs/tabletop.md``.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import numpy as np
 import torch
@@ -71,6 +48,15 @@ from torch import Tensor
 from ...chain import Example, Piece, Step
 from ...seeds import HELD_OUT_SEED
 from ...vocab import Vocab
+from .config import (
+    EVAL_STREAM,
+    TRAIN_STREAM,
+    Encoded,
+    Observation,
+    TabletopTaskConfig,
+    cloud_seed,
+    eval_scene_seed,
+)
 from .encoders import (
     FrozenCloudEncoder,
     FrozenImageEncoder,
@@ -78,202 +64,17 @@ from .encoders import (
     Standardiser,
     encode_state,
 )
-from .expert import Demo, imagined_hops, make_demos, run_expert
+from .expert import Demo, imagined_hops, make_demos, pose_actions, pose_targets, run_expert
 from .families import WORDS, roles
 from .observe import STATE_DIM, local_cloud, point_cloud, render, robot_state
-from .scene import FAMILIES, Scene
+from .scene import Scene
 from .sim import ACTION_DIM, TabletopConfig, TabletopEnv
 
-TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training / held-out draws
-EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
-_DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = seed * stride + i
-OBSERVATIONS = ("reasoning", "decision")
-HOP_VIEWS = ("local", "table")
 STATS_DEMO_SEED, STATS_DEMOS = 424_242, 3          # the fixed sample the standardisers are fitted on
 _STANDARDISERS: dict[tuple, dict[str, Standardiser]] = {}   # fitted once per encoder config
 _TRAINING_DATA: dict[tuple, tuple] = {}     # (demos, pairs, encoded frames) per data config, see demos
 _TRAINING_DATA_KEEP = 2                     # configs kept per process (oldest dropped first)
-CLOUD_ENCODERS = ("palette", "palette-colour", "palette-objects", "random")
 
-
-@dataclass
-class TabletopTaskConfig:
-    """Everything that defines the data and the frozen encoders (JSON-able; rebuilds the task).
-
-    families:          task families used for training and evaluation.
-    demos_per_family:  expert demos per family (paper: 100 per RLBench task).
-    demo_seed:         ``make_demos`` seed of the training demos (reset seeds < 10^12).
-    demo_noise:        perturbation of the training demos (DART; std as a fraction of the
-                       step limit, :func:`.expert.run_expert`); demos that end unsuccessful are
-                       dropped. Held-out demos (:meth:`Tabletop.sample`) are never perturbed.
-    image_size, patch, image_width:   rendered image S x S, patch p, token width F_img.
-    cloud_points:      N points of the sensed cloud.
-    cloud_encoder:     "palette-objects" (default; :class:`.encoders.PaletteCloudEncoder` with
-                       ``objects=True``: one token per palette colour, its pad, marker and
-                       block positions, grounded by :meth:`Tabletop.ground`), "palette"
-                       (one token per (colour, level) group), "palette-colour" (the same
-                       numbers, one token per colour, table and gripper included) or "random"
-                       (:class:`.encoders.FrozenCloudEncoder`: ``cloud_grid`` x ``cloud_grid``
-                       cells, token width ``cloud_width``); see the design notes above.
-    encoder_seed:      seed of the frozen encoders.
-    step_order:        modalities of the keyframe's teacher steps s_1..s_3, in chain order. The
-                       state comes first: it carries the subgoal pose the action stream needs,
-                       and as z_1 it is generated from x alone, before any generated block
-                       could have drifted (see DESIGN NOTES).
-    hop_modalities:    modalities of each imagined ``relay`` hop keyframe's teacher steps
-                       (the scene with the block carried over that hop's pad; the steps come
-                       before the next real keyframe's, while the block is not yet released).
-                       The point cloud (default) says which pad the block is over, so a hop
-                       step holds the look-up's result as an object, not only as a position.
-    hop_view:          the point cloud of a hop keyframe: "local" (default; the gripper's
-                       close-up, :func:`.observe.local_cloud`: the hop's pad, the marker on
-                       it and the carried block, nothing else) or "table" (the whole table,
-                       as the real keyframes). Seen whole, a hop keyframe differs from the
-                       scene in x by one block's position, a small part of its thought block
-                       that the generator's error swamps; the close-up *is* the look-up's
-                       result (this pad, and the colour its marker names next).
-    action_horizon:    H, actions per chunk.
-    ratios:            reasoning-to-action ratios r mixed in training (delta in [0, r)).
-    reason_every:      one reasoning update per this many decisions at evaluation (paper: 4).
-    observation:       "reasoning" (x at tau0, the latent policy) or "decision" (x at tau,
-                       the ``direct`` policy that re-encodes at every decision).
-    standardise:       put a fixed :class:`.encoders.Standardiser` after each frozen encoder
-                       (fitted once on ``STATS_DEMOS`` expert demos per family of reset
-                       seed ``STATS_DEMO_SEED``): features with unit variance across scenes,
-                       so continuation targets are learnable (see DESIGN NOTES).
-    action_scale, action_offset:  a_n = (a - offset) / scale, per action dimension.
-    max_steps:         rollout step limit per family (same order as ``families``).
-    family_weights:    share of each family in a training batch (same order; normalised;
-                       default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
-                       the others' share: its look-ups are keyed by computed
-                       values, which sit on a long plateau before they are learned (as in
-                       pointer-chase), while the other families need only control.
-    """
-
-    families: tuple[str, ...] = ("pick_place", "stack", "relay")
-    demos_per_family: int = 100
-    demo_seed: int = 0
-    demo_noise: float = 0.3
-    image_size: int = 32
-    patch: int = 32
-    image_width: int = 32
-    cloud_points: int = 256
-    cloud_grid: int = 4
-    cloud_encoder: str = "palette-objects"
-    cloud_width: int = 48
-    encoder_seed: int = 1234
-    step_order: tuple[str, ...] = ("state", "pointcloud", "image")
-    hop_modalities: tuple[str, ...] = ("pointcloud",)
-    hop_view: str = "local"
-    action_horizon: int = 4
-    ratios: tuple[int, ...] = (1, 2, 4)
-    reason_every: int = 4
-    observation: str = "reasoning"
-    standardise: bool = True
-    action_scale: tuple[float, ...] = (0.25, 0.25, 0.1, 1.0, 1.0, 0.5, 0.5)
-    action_offset: tuple[float, ...] = (0.5, 0.5, 0.15, 0.0, 0.0, 0.0, 0.5)
-    max_steps: tuple[int, ...] = (40, 40, 40)
-    family_weights: tuple[float, ...] | None = None
-
-    def __post_init__(self):
-        self.families = tuple(self.families)
-        self.step_order = tuple(self.step_order)
-        self.hop_modalities = tuple(self.hop_modalities)
-        if not self.hop_modalities or not set(self.hop_modalities) <= {"image", "pointcloud", "state"} \
-                or len(set(self.hop_modalities)) != len(self.hop_modalities):
-            raise ValueError(f"hop_modalities must be distinct modalities among image, pointcloud and "
-                             f"state, got {self.hop_modalities}")
-        if self.hop_view not in HOP_VIEWS:
-            raise ValueError(f"hop_view must be one of {HOP_VIEWS}, got {self.hop_view!r}")
-        if sorted(self.step_order) != ["image", "pointcloud", "state"]:
-            raise ValueError(f"step_order must order image, pointcloud and state, got {self.step_order}")
-        self.ratios = tuple(int(r) for r in self.ratios)
-        self.action_scale = tuple(float(s) for s in self.action_scale)
-        self.action_offset = tuple(float(s) for s in self.action_offset)
-        self.max_steps = tuple(int(s) for s in self.max_steps)
-        if self.family_weights is None:
-            self.family_weights = tuple(2.0 if f == "relay" else 1.0 for f in self.families)
-        self.family_weights = tuple(float(w) for w in self.family_weights)
-        if len(self.family_weights) != len(self.families) or min(self.family_weights) < 0 \
-                or sum(self.family_weights) <= 0:
-            raise ValueError(f"family_weights needs one non-negative weight per family "
-                             f"({len(self.families)}), not all zero, got {self.family_weights}")
-        if not self.families or any(f not in FAMILIES for f in self.families):
-            raise ValueError(f"families must be a non-empty subset of {FAMILIES}, got {self.families}")
-        if len(set(self.families)) != len(self.families):
-            raise ValueError(f"families must be distinct, got {self.families}")
-        if len(self.max_steps) != len(self.families) or min(self.max_steps) < 1:
-            raise ValueError(f"max_steps needs one positive limit per family ({len(self.families)}), "
-                             f"got {self.max_steps}")
-        for name in ("demos_per_family", "image_size", "patch", "image_width", "cloud_points",
-                     "cloud_grid", "cloud_width", "action_horizon", "reason_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"TabletopTaskConfig.{name} must be a positive int, got {v!r}")
-        if not 0 <= self.demo_seed < EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE):
-            raise ValueError(f"demo_seed must be in [0, {EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE)}) "
-                             f"so training scenes never meet held-out ones, got {self.demo_seed}")
-        if not 0.0 <= self.demo_noise <= 1.0:
-            raise ValueError(f"demo_noise must be in [0, 1], got {self.demo_noise}")
-        if not self.ratios or min(self.ratios) < 1:
-            raise ValueError(f"ratios must be positive ints, got {self.ratios}")
-        if self.cloud_encoder not in CLOUD_ENCODERS:
-            raise ValueError(f"cloud_encoder must be one of {CLOUD_ENCODERS}, got {self.cloud_encoder!r}")
-        if self.observation not in OBSERVATIONS:
-            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
-        if len(self.action_scale) != ACTION_DIM or len(self.action_offset) != ACTION_DIM:
-            raise ValueError(f"action_scale and action_offset need {ACTION_DIM} entries")
-        if min(self.action_scale) <= 0:
-            raise ValueError(f"action_scale must be positive, got {self.action_scale}")
-        if self.image_size % self.patch:
-            raise ValueError(f"image_size={self.image_size} must be a multiple of patch={self.patch}")
-        if self.cloud_points < 16:
-            raise ValueError(f"cloud_points must be >= 16, got {self.cloud_points}")
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What the robot senses at one instant (raw, before the frozen encoders).
-
-    image (S, S, 3) uint8, or None when not rendered; cloud (N, 6) float32 (xyz, rgb), or
-    None; state (8,) float32 (see :func:`.observe.robot_state`).
-    """
-
-    image: np.ndarray | None
-    cloud: np.ndarray | None
-    state: np.ndarray
-
-
-@dataclass(frozen=True)
-class Encoded:
-    """An observation through the frozen encoders: image (N_img, F_img), cloud (N_pc, F_pc),
-    state (1, 8) float32 tensors."""
-
-    image: Tensor
-    cloud: Tensor
-    state: Tensor
-
-
-def cloud_seed(scene_seed: int, t: int) -> int:
-    """Sampling seed of the point cloud of episode ``scene_seed`` at step ``t`` (deterministic)."""
-    return int((scene_seed * 7919 + t) % 2**32)
-
-
-def eval_scene_seed(data_seed: int, i: int) -> int:
-    """Reset seed of held-out scene ``i`` of evaluation seed ``data_seed`` (never a training seed)."""
-    return EVAL_SCENE_BASE + int(data_seed) * 100_003 + int(i)
-
-
-def pose_targets(demo: Demo) -> np.ndarray:
-    """(T, 7) float32: the target pose of each step of ``demo``, ``(x, y, z, 0, 0, yaw, open)``
-    of the keyframe its segment ends at (step t moves ``scenes[t]`` towards
-    ``scenes[keyframes[j]]``, j the first keyframe after t)."""
-    j = np.searchsorted(demo.keyframes, np.arange(demo.T), side="right")                 # (T,)
-    out = np.zeros((demo.T, ACTION_DIM), dtype=np.float32)
-    for t, k in enumerate(demo.keyframes[np.minimum(j, len(demo.keyframes) - 1)]):
-        s = demo.scenes[int(k)]
-        out[t, :3], out[t, 5], out[t, 6] = s.gripper_pos, s.gripper_yaw, float(s.gripper_open)
-    return out
 
 
 def _features(e: Encoded, modality: str) -> Tensor:
@@ -426,24 +227,9 @@ class Tabletop:
         return actions * self._scale + self._offset
 
     def to_sim_actions(self, poses: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """Target poses (B, 7) and robot states (B, 8) -> the simulator's delta actions (B, 7):
-        the expert's rule (:func:`.expert.segment_actions`): a straight line to the target in the
-        fewest steps within the step limits, the grip open iff the pose's grip > 0.5; a step
-        that changes the grip does it in place, as the expert's grasp and release keyframes do
-        (closing while moving would close somewhere the policy did not aim at)."""
-        poses, states = np.asarray(poses, np.float64), np.asarray(states, np.float64)
-        c = self.sim_config
-        d = poses[:, :3] - states[:, :3]                                                 # (B, 3)
-        dyaw = (poses[:, 5] - np.arctan2(states[:, 3], states[:, 4]) + np.pi) % (2 * np.pi) - np.pi
-        n = np.ceil(np.maximum.reduce([np.abs(d).max(1) / (c.max_step * 0.999),
-                                       np.abs(dyaw) / (c.max_yaw_step * 0.999),
-                                       np.ones(len(d))]))                               # (B,)
-        out = np.zeros((len(d), ACTION_DIM))
-        out[:, :3] = d / n[:, None]
-        out[:, 5] = dyaw / n
-        out[:, 6] = (poses[:, 6] > 0.5).astype(np.float64)
-        out[out[:, 6] != states[:, 5], :6] = 0.0                 # state[5]: the gripper is open
-        return out
+        """Target poses (B, 7) and robot states (B, 8) -> the simulator's delta actions (B, 7),
+        by the expert's rule (:func:`.expert.pose_actions`)."""
+        return pose_actions(poses, states, self.sim_config)
 
     # --- demos and examples --------------------------------------------------------------
     @property
@@ -611,5 +397,4 @@ class Tabletop:
                                  timed_decisions=timed_decisions)
 
 
-__all__ = ["Encoded", "Observation", "Tabletop", "TabletopTaskConfig", "cloud_seed",
-           "eval_scene_seed"]
+__all__ = ["Tabletop"]

@@ -1,0 +1,191 @@
+"""The tabletop task's configuration and the records it passes around: :class:`TabletopTaskConfig`
+(everything that defines the data and the frozen encoders; JSON-able), :class:`Observation` (what
+the robot senses), :class:`Encoded` (an observation through the frozen encoders), and the seeds of
+point clouds and held-out scenes. The task itself is :class:`.task.Tabletop`; why it is
+configured as it is, ``docs/tabletop.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from torch import Tensor
+
+from .scene import FAMILIES
+from .sim import ACTION_DIM
+
+TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training / held-out draws
+EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
+_DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = seed * stride + i
+OBSERVATIONS = ("reasoning", "decision")
+HOP_VIEWS = ("local", "table")
+CLOUD_ENCODERS = ("palette", "palette-colour", "palette-objects", "random")
+
+
+@dataclass
+class TabletopTaskConfig:
+    """Everything that defines the data and the frozen encoders (JSON-able; rebuilds the task).
+
+    families:          task families used for training and evaluation.
+    demos_per_family:  expert demos per family (paper: 100 per RLBench task).
+    demo_seed:         ``make_demos`` seed of the training demos (reset seeds < 10^12).
+    demo_noise:        perturbation of the training demos (DART; std as a fraction of the
+                       step limit, :func:`.expert.run_expert`); demos that end unsuccessful are
+                       dropped. Held-out demos (:meth:`Tabletop.sample`) are never perturbed.
+    image_size, patch, image_width:   rendered image S x S, patch p, token width F_img.
+    cloud_points:      N points of the sensed cloud.
+    cloud_encoder:     "palette-objects" (default; :class:`.encoders.PaletteCloudEncoder` with
+                       ``objects=True``: one token per palette colour, its pad, marker and
+                       block positions, grounded by :meth:`Tabletop.ground`), "palette"
+                       (one token per (colour, level) group), "palette-colour" (the same
+                       numbers, one token per colour, table and gripper included) or "random"
+                       (:class:`.encoders.FrozenCloudEncoder`: ``cloud_grid`` x ``cloud_grid``
+                       cells, token width ``cloud_width``); see the design notes above.
+    encoder_seed:      seed of the frozen encoders.
+    step_order:        modalities of the keyframe's teacher steps s_1..s_3, in chain order. The
+                       state comes first: it carries the subgoal pose the action stream needs,
+                       and as z_1 it is generated from x alone, before any generated block
+                       could have drifted (see DESIGN NOTES).
+    hop_modalities:    modalities of each imagined ``relay`` hop keyframe's teacher steps
+                       (the scene with the block carried over that hop's pad; the steps come
+                       before the next real keyframe's, while the block is not yet released).
+                       The point cloud (default) says which pad the block is over, so a hop
+                       step holds the look-up's result as an object, not only as a position.
+    hop_view:          the point cloud of a hop keyframe: "local" (default; the gripper's
+                       close-up, :func:`.observe.local_cloud`: the hop's pad, the marker on
+                       it and the carried block, nothing else) or "table" (the whole table,
+                       as the real keyframes). Seen whole, a hop keyframe differs from the
+                       scene in x by one block's position, a small part of its thought block
+                       that the generator's error swamps; the close-up *is* the look-up's
+                       result (this pad, and the colour its marker names next).
+    action_horizon:    H, actions per chunk.
+    ratios:            reasoning-to-action ratios r mixed in training (delta in [0, r)).
+    reason_every:      one reasoning update per this many decisions at evaluation (paper: 4).
+    observation:       "reasoning" (x at tau0, the latent policy) or "decision" (x at tau,
+                       the ``direct`` policy that re-encodes at every decision).
+    standardise:       put a fixed :class:`.encoders.Standardiser` after each frozen encoder
+                       (fitted once on ``STATS_DEMOS`` expert demos per family of reset
+                       seed ``STATS_DEMO_SEED``): features with unit variance across scenes,
+                       so continuation targets are learnable (see DESIGN NOTES).
+    action_scale, action_offset:  a_n = (a - offset) / scale, per action dimension.
+    max_steps:         rollout step limit per family (same order as ``families``).
+    family_weights:    share of each family in a training batch (same order; normalised;
+                       default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
+                       the others' share: its look-ups are keyed by computed
+                       values, which sit on a long plateau before they are learned (as in
+                       pointer-chase), while the other families need only control.
+    """
+
+    families: tuple[str, ...] = ("pick_place", "stack", "relay")
+    demos_per_family: int = 100
+    demo_seed: int = 0
+    demo_noise: float = 0.3
+    image_size: int = 32
+    patch: int = 32
+    image_width: int = 32
+    cloud_points: int = 256
+    cloud_grid: int = 4
+    cloud_encoder: str = "palette-objects"
+    cloud_width: int = 48
+    encoder_seed: int = 1234
+    step_order: tuple[str, ...] = ("state", "pointcloud", "image")
+    hop_modalities: tuple[str, ...] = ("pointcloud",)
+    hop_view: str = "local"
+    action_horizon: int = 4
+    ratios: tuple[int, ...] = (1, 2, 4)
+    reason_every: int = 4
+    observation: str = "reasoning"
+    standardise: bool = True
+    action_scale: tuple[float, ...] = (0.25, 0.25, 0.1, 1.0, 1.0, 0.5, 0.5)
+    action_offset: tuple[float, ...] = (0.5, 0.5, 0.15, 0.0, 0.0, 0.0, 0.5)
+    max_steps: tuple[int, ...] = (40, 40, 40)
+    family_weights: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        self.families = tuple(self.families)
+        self.step_order = tuple(self.step_order)
+        self.hop_modalities = tuple(self.hop_modalities)
+        if not self.hop_modalities or not set(self.hop_modalities) <= {"image", "pointcloud", "state"} \
+                or len(set(self.hop_modalities)) != len(self.hop_modalities):
+            raise ValueError(f"hop_modalities must be distinct modalities among image, pointcloud and "
+                             f"state, got {self.hop_modalities}")
+        if self.hop_view not in HOP_VIEWS:
+            raise ValueError(f"hop_view must be one of {HOP_VIEWS}, got {self.hop_view!r}")
+        if sorted(self.step_order) != ["image", "pointcloud", "state"]:
+            raise ValueError(f"step_order must order image, pointcloud and state, got {self.step_order}")
+        self.ratios = tuple(int(r) for r in self.ratios)
+        self.action_scale = tuple(float(s) for s in self.action_scale)
+        self.action_offset = tuple(float(s) for s in self.action_offset)
+        self.max_steps = tuple(int(s) for s in self.max_steps)
+        if self.family_weights is None:
+            self.family_weights = tuple(2.0 if f == "relay" else 1.0 for f in self.families)
+        self.family_weights = tuple(float(w) for w in self.family_weights)
+        if len(self.family_weights) != len(self.families) or min(self.family_weights) < 0 \
+                or sum(self.family_weights) <= 0:
+            raise ValueError(f"family_weights needs one non-negative weight per family "
+                             f"({len(self.families)}), not all zero, got {self.family_weights}")
+        if not self.families or any(f not in FAMILIES for f in self.families):
+            raise ValueError(f"families must be a non-empty subset of {FAMILIES}, got {self.families}")
+        if len(set(self.families)) != len(self.families):
+            raise ValueError(f"families must be distinct, got {self.families}")
+        if len(self.max_steps) != len(self.families) or min(self.max_steps) < 1:
+            raise ValueError(f"max_steps needs one positive limit per family ({len(self.families)}), "
+                             f"got {self.max_steps}")
+        for name in ("demos_per_family", "image_size", "patch", "image_width", "cloud_points",
+                     "cloud_grid", "cloud_width", "action_horizon", "reason_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"TabletopTaskConfig.{name} must be a positive int, got {v!r}")
+        if not 0 <= self.demo_seed < EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE):
+            raise ValueError(f"demo_seed must be in [0, {EVAL_SCENE_BASE // (2 * _DEMO_SEED_STRIDE)}) "
+                             f"so training scenes never meet held-out ones, got {self.demo_seed}")
+        if not 0.0 <= self.demo_noise <= 1.0:
+            raise ValueError(f"demo_noise must be in [0, 1], got {self.demo_noise}")
+        if not self.ratios or min(self.ratios) < 1:
+            raise ValueError(f"ratios must be positive ints, got {self.ratios}")
+        if self.cloud_encoder not in CLOUD_ENCODERS:
+            raise ValueError(f"cloud_encoder must be one of {CLOUD_ENCODERS}, got {self.cloud_encoder!r}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if len(self.action_scale) != ACTION_DIM or len(self.action_offset) != ACTION_DIM:
+            raise ValueError(f"action_scale and action_offset need {ACTION_DIM} entries")
+        if min(self.action_scale) <= 0:
+            raise ValueError(f"action_scale must be positive, got {self.action_scale}")
+        if self.image_size % self.patch:
+            raise ValueError(f"image_size={self.image_size} must be a multiple of patch={self.patch}")
+        if self.cloud_points < 16:
+            raise ValueError(f"cloud_points must be >= 16, got {self.cloud_points}")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the robot senses at one instant (raw, before the frozen encoders).
+
+    image (S, S, 3) uint8, or None when not rendered; cloud (N, 6) float32 (xyz, rgb), or
+    None; state (8,) float32 (see :func:`.observe.robot_state`).
+    """
+
+    image: np.ndarray | None
+    cloud: np.ndarray | None
+    state: np.ndarray
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """An observation through the frozen encoders: image (N_img, F_img), cloud (N_pc, F_pc),
+    state (1, 8) float32 tensors."""
+
+    image: Tensor
+    cloud: Tensor
+    state: Tensor
+
+
+def cloud_seed(scene_seed: int, t: int) -> int:
+    """Sampling seed of the point cloud of episode ``scene_seed`` at step ``t`` (deterministic)."""
+    return int((scene_seed * 7919 + t) % 2**32)
+
+
+def eval_scene_seed(data_seed: int, i: int) -> int:
+    """Reset seed of held-out scene ``i`` of evaluation seed ``data_seed`` (never a training seed)."""
+    return EVAL_SCENE_BASE + int(data_seed) * 100_003 + int(i)
