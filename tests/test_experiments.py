@@ -68,7 +68,7 @@ def test_tabletop_diagnosis_prints_every_measure(tiny_tabletop_runs, capsys):
     out = capsys.readouterr().out
     for key in ("target pose (generated chain)", "target pose (teacher chain)",
                 "target pose (zeroed chain)", "block 1 (", "by the keyframe ahead",
-                "relay hop blocks nearest the right pad's", "relay, block 1 (pointcloud): spread"):
+                "relay hop blocks nearest the right pad's", "relay, block 1 (state): spread"):
         assert key in out
     shares = re.findall(r"block \d: (\d\.\d\d) / (\d\.\d\d) \(n=(\d+)\)", out)
     assert shares and all(0 <= float(a) <= 1 and 0 <= float(b) <= 1 for a, b, _ in shares)

@@ -380,7 +380,7 @@ def test_expert_keyframe_poses_replay_a_noiseless_demo_to_success(task, family):
 
 def test_examples_are_well_formed(task):
     H, order, hop = task.cfg.action_horizon, list(task.cfg.step_order), list(task.cfg.hop_modalities)
-    assert order == ["state", "pointcloud", "image"] and hop == ["pointcloud"]          # the defaults
+    assert order == ["state", "pointcloud", "image"] and hop == ["state"]               # the defaults
     max_blocks = model_config(task, "unildr").max_blocks
     assert max_blocks == task.sim_config.relay_hops * len(hop) + len(order)             # the longest chain
     families = set()

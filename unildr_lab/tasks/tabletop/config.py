@@ -46,12 +46,16 @@ class TabletopTaskConfig:
     step_order:        modalities of the keyframe's teacher steps s_1..s_3, in chain order. The
                        state comes first: it carries the subgoal pose the action stream needs,
                        and as z_1 it is generated from x alone, before any generated block
-                       could have drifted (see DESIGN NOTES).
+                       could have drifted.
     hop_modalities:    modalities of each imagined ``relay`` hop keyframe's teacher steps
-                       (the scene with the block carried over that hop's pad; the steps come
+                       (the block carried over the pad that look-up reads; the steps come
                        before the next real keyframe's, while the block is not yet released).
-                       The point cloud (default) says which pad the block is over, so a hop
-                       step holds the look-up's result as an object, not only as a position.
+                       The robot state (default) puts the gripper over that pad: its thought
+                       blocks spread across scenes as widely as the real keyframes' state
+                       blocks, which the generator does produce, while the point-cloud hop
+                       blocks of one scene's pads lie closer together than the generator's
+                       error (``experiments/tabletop_diagnose.py --hops``); a state block is
+                       also one token in every pass instead of six.
     hop_view:          the point cloud of a hop keyframe: "local" (default; the gripper's
                        close-up, :func:`.observe.local_cloud`: the hop's pad, the marker on
                        it and the carried block, nothing else) or "table" (the whole table,
@@ -67,7 +71,7 @@ class TabletopTaskConfig:
     standardise:       put a fixed :class:`.encoders.Standardiser` after each frozen encoder
                        (fitted once on ``STATS_DEMOS`` expert demos per family of reset
                        seed ``STATS_DEMO_SEED``): features with unit variance across scenes,
-                       so continuation targets are learnable (see DESIGN NOTES).
+                       so continuation targets are learnable (docs/tabletop.md).
     action_scale, action_offset:  a_n = (a - offset) / scale, per action dimension.
     max_steps:         rollout step limit per family (same order as ``families``).
     family_weights:    share of each family in a training batch (same order; normalised;
@@ -90,7 +94,7 @@ class TabletopTaskConfig:
     cloud_width: int = 48
     encoder_seed: int = 1234
     step_order: tuple[str, ...] = ("state", "pointcloud", "image")
-    hop_modalities: tuple[str, ...] = ("pointcloud",)
+    hop_modalities: tuple[str, ...] = ("state",)
     hop_view: str = "local"
     action_horizon: int = 4
     ratios: tuple[int, ...] = (1, 2, 4)
