@@ -3,9 +3,8 @@
 The kit's models are a few hundred thousand parameters; a training step is a few dozen small
 matrix products, too small to split across cores. A second torch thread then mostly waits for
 the first, and on a machine where other work keeps the cores busy the threads take turns
-spinning on each other: ``benchmarks/threads.py`` times a training step at 1 and 2 threads
-beside a CPU-bound process (notebook 05 measured 616 s in fast mode at torch's default two
-threads against 74 s at one).
+spinning on each other: ``benchmarks/threads.py`` times a training step at 1 and 2 threads,
+alone and beside a CPU-bound process (its figures are in ``docs/notebooks.md``).
 
 :func:`set_default` is called when :mod:`unildr_lab.notebook` is imported and when the
 ``unildr-lab`` command starts. It chooses, in this order:

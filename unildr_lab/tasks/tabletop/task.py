@@ -239,7 +239,7 @@ class Tabletop:
         The demos and their encoded frames are shared by every task of this process with the
         same data and encoder fields (``_TRAINING_DATA``): ``for_config``'s copy, and the runs
         one ``reproduce`` worker trains one after another, render and encode each frame once
-        (about 24k frames at the default size, a good part of a short run's time)."""
+        (rendering and encoding every demo frame is a good part of a short run's time)."""
         if self._demos is None:
             if self._data_key not in _TRAINING_DATA:
                 c = self.cfg
