@@ -12,9 +12,7 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "unildr_lab"
 MAX_LINES = 400
 # modules over MAX_LINES, each with why it may be for now (owners: split when next touched)
-LONG_OK = {
-    "unildr_lab.datasets.zebra_cot": "the Zebra-CoT loader: one reader of one file layout",
-}
+LONG_OK: dict[str, str] = {}
 # import circles still to remove, each with where it comes from (owners: remove, then delete here)
 KNOWN_CIRCLES: dict[frozenset[str], str] = {}
 # paper concept -> the module named after it, and a phrase its docstring must hold

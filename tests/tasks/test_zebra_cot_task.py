@@ -12,7 +12,8 @@ from PIL import Image
 
 from unildr_lab import runs
 from unildr_lab.cli import main
-from unildr_lab.datasets.zebra_cot import ZebraCoTError, sample_rows, write_zebra_cot_sample
+from unildr_lab.datasets.zebra_cot import ZebraCoTError
+from unildr_lab.datasets.zebra_cot_sample import sample_rows, write_zebra_cot_sample
 from unildr_lab.seeds import HELD_OUT_SEED
 from unildr_lab.tasks import get_task
 from unildr_lab.tasks.zebra_cot import words_of
