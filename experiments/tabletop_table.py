@@ -75,8 +75,13 @@ def _rates(pairs: list[tuple[str, str]], repeats: int, decisions: int) -> dict[s
     return out
 
 
-def _ms(values: list[float]) -> str:
-    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if values else "-"
+def _ms(values: list[float], digits: int = 2) -> str:
+    """Mean ± std over the training seeds (the value alone for one seed)."""
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{np.mean(values):.{digits}f} ± {np.std(values):.{digits}f}"
 
 
 def two_plus(row: dict) -> float:
@@ -92,8 +97,9 @@ def markdown(stored: dict) -> str:
     fams = list(rows[0]["by_task"])
     hops = sorted({h for r in rows for h in r["by_hops"]}, key=int)
     seeds = sorted({r["train_seed"] for r in rows})
+    spread = "mean ± std over the seeds" if len(seeds) > 1 else "one training seed, so no spread yet"
     out = [f"Training seeds {seeds}; {rows[0]['n_rollouts']} held-out rollouts per run and "
-           f"condition (evaluation seed {HELD_OUT_SEED} + training seed); mean ± std over the seeds.",
+           f"condition (evaluation seed {HELD_OUT_SEED} + training seed); {spread}.",
            "", "| policy | success | " + " | ".join(fams) + " | relay by hops "
            + " / ".join(hops) + " | train seconds |", "|---" * (len(fams) + 4) + "|"]
     for name in ("unildr", "direct"):
@@ -103,7 +109,7 @@ def markdown(stored: dict) -> str:
                 continue
             label = name if iv == "intact" else f"{name}, {iv} chain"
             by_h = " / ".join(_ms([r["by_hops"].get(h, np.nan) for r in sel]) for h in hops)
-            secs = _ms([r["train_seconds"] for r in sel]).replace(".00 ±", " ±") if iv == "intact" else ""
+            secs = _ms([r["train_seconds"] for r in sel], digits=0) if iv == "intact" else ""
             out.append(f"| {label} | {_ms([r['success'] for r in sel])} | "
                        + " | ".join(_ms([r["by_task"][f] for r in sel]) for f in fams)
                        + f" | {by_h} | {secs} |")
