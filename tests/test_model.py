@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from unildr_lab import UniLaDiR, UniLaDiRConfig
+from unildr_lab import UniLaDiR, UniLaDiRConfig, runs
 from unildr_lab.backbones import BackboneError
 from unildr_lab.chain import ChainError, Example, Piece, Step
 
@@ -571,6 +571,41 @@ def test_separate_stage_fix_encoder(float64):
     model.zero_grad()
     model.loss(data).total.backward()
     assert model.encoder.paths["unified"].query.grad is None
+
+
+def test_target_refresh_gives_the_generator_a_snapshot_and_the_continuation_the_live_encoder(float64):
+    """``target_refresh``: the diffusion pass learns the snapshot's blocks (refreshed by
+    ``fix_encoder``), the continuation pass reads and trains the live encoder; before the first
+    snapshot, and with ``target_refresh=0``, both are z*."""
+    model = model_for(target_refresh=2)
+    data = batch((1, 2, 3))
+    with torch.no_grad():
+        live = model.encode(data)
+        assert model.diffusion_targets(data, live) is live              # no snapshot yet
+        model.fix_encoder()
+        perturb(model.backbone)
+        perturb(model.encoder)
+        moved, target = model.encode(data), model.diffusion_targets(data, model.encode(data))
+    for a, b, c in zip(live, moved, target, strict=True):
+        torch.testing.assert_close(a, c, rtol=0, atol=ATOL_F64)       # the snapshot's, not the live one's
+        assert not torch.allclose(b, c)
+    model.zero_grad()
+    model.loss(data).total.backward()
+    assert model.encoder.paths["unified"].query.grad is not None        # the live encoder still trains
+    assert all(p.grad is None for p in model.fixed_encoder.parameters())
+    plain = model_for()
+    z = plain.encode(data)
+    assert plain.diffusion_targets(data, z) is z
+    refresh = runs.stage_switch(10)
+    refreshed = []
+    model.fix_encoder = lambda: refreshed.append(True)
+    for s in range(7):
+        refresh(model, s)
+    assert len(refreshed) == 4                                          # steps 0, 2, 4, 6
+    with pytest.raises(ValueError, match="target_refresh"):
+        config(target_refresh=2, schedule="separate-stage")
+    with pytest.raises(ValueError, match="target_refresh"):
+        config(target_refresh=-1)
 
 
 def test_fix_encoder_needs_separate_stage():

@@ -59,6 +59,8 @@ class UniLaDiRConfig:
                                       # (flow only; masks.diffusion_mask(samples=); 1 = one draw per block)
     action_prediction: str = "velocity"  # action flow head: the velocity or the clean chunk (generators.py)
     schedule: str = "joint"
+    target_refresh: int = 0           # joint only: diffusion targets from an encoder snapshot taken
+                                      # every this many steps (0: the live encoder, the paper's)
     mot: bool = False                 # mixture of transformers: reasoning + action expert (mot.py)
     # losses (paper: lambda_y = 2, lambda = 5)
     lambda_y: float = 2.0
@@ -97,6 +99,13 @@ class UniLaDiRConfig:
                      "action_temperature"):
             if getattr(self, name) < 0:
                 raise ValueError(f"UniLaDiRConfig.{name} must be >= 0")
+        if isinstance(self.target_refresh, bool) or not isinstance(self.target_refresh, int) \
+                or self.target_refresh < 0:
+            raise ValueError(f"UniLaDiRConfig.target_refresh must be an int >= 0, "
+                             f"got {self.target_refresh!r}")
+        if self.target_refresh and self.schedule != "joint":
+            raise ValueError("UniLaDiRConfig.target_refresh needs schedule='joint' (separate-stage "
+                             "fixes its targets once)")
         if self.diffusion_samples > 1 and self.generator != "flow":
             raise ValueError(f"UniLaDiRConfig.diffusion_samples={self.diffusion_samples} needs the flow "
                              f"generator: {self.generator} draws no noise, every copy would be the same")

@@ -72,8 +72,9 @@ class UniLaDiR(nn.Module):
         self.action_flow = ActionHead(cfg.action_prediction)   # always flow matching (.action_head)
         self.encoder = (LatentEncoder(cfg, self.backbone, self.embed.features)
                         if cfg.reasoning else None)
-        if cfg.reasoning and cfg.schedule == "separate-stage":
-            # stage 2 reads z* from this snapshot; kept in the state dict so resuming works
+        if cfg.reasoning and (cfg.schedule == "separate-stage" or cfg.target_refresh):
+            # stage 2 (or, with target_refresh, the diffusion pass) reads z* from this snapshot;
+            # kept in the state dict so resuming works
             self.fixed_encoder = self.encoder.frozen_copy(self.backbone, self.embed.features)
             self.register_buffer("encoder_fixed", torch.tensor(False))
 
@@ -121,15 +122,27 @@ class UniLaDiR(nn.Module):
         if self.encoder is None:
             like = self.embed.latent_in.weight
             return [like.new_zeros(0, self.cfg.n_query, self.cfg.d_latent) for _ in examples]
-        if getattr(self, "encoder_fixed", None) is not None and bool(self.encoder_fixed):
-            with torch.no_grad():
-                return self.fixed_encoder(examples, self.backbone, self.embed.features)
+        if self.cfg.schedule == "separate-stage" and bool(self.encoder_fixed):
+            return self._snapshot_encode(examples)
         return self.encoder(examples, self.backbone, self.embed.features)
 
+    def _snapshot_encode(self, examples: list[Example]) -> list[Tensor]:
+        with torch.no_grad():
+            return self.fixed_encoder(examples, self.backbone, self.embed.features)
+
+    def diffusion_targets(self, examples: list[Example], z_star: list[Tensor]) -> list[Tensor]:
+        """The blocks the generator learns: z* itself, or with ``target_refresh`` the encoder
+        snapshot's blocks (a target that moves only at each refresh, while the continuation
+        pass keeps shaping the live encoder; ``docs/tabletop.md`` says why)."""
+        if self.cfg.target_refresh and bool(self.encoder_fixed):
+            return self._snapshot_encode(examples)
+        return z_star
+
     def fix_encoder(self) -> None:
-        """Separate-stage training: freeze a snapshot of the encoder path for stage 2."""
+        """Copy the encoder path into the snapshot: for separate-stage at the start of stage 2
+        (it is then read everywhere), with ``target_refresh`` at every refresh."""
         if getattr(self, "encoder_fixed", None) is None:
-            raise ValueError("fix_encoder() needs schedule='separate-stage'")
+            raise ValueError("fix_encoder() needs schedule='separate-stage' or target_refresh > 0")
         snap = self.encoder.frozen_copy(self.backbone, self.embed.features)
         self.fixed_encoder.load_state_dict(snap.state_dict())
         self.encoder_fixed.fill_(True)
@@ -215,13 +228,15 @@ class UniLaDiR(nn.Module):
         if self.training and cfg.predicted_chain and diffusion and cfg.reasoning:
             # pass 3 first: a random part of the batch reads its own predicted chain in pass 2,
             # so the action stream and the targets also learn from chains like generated ones
-            diff, z_hat = self._diffusion(examples, z_star, xs, estimates=True)
+            diff, z_hat = self._diffusion(examples, self.diffusion_targets(examples, z_star), xs,
+                                          estimates=True)
             pick = (torch.rand(len(examples)) < cfg.predicted_chain).tolist()
             z_read = [zh if p else z for z, zh, p in zip(z_star, z_hat, pick, strict=True)]
             cont, out, stop = self._continuation(examples, z_read, xs)
         else:
             cont, out, stop = self._continuation(examples, z_star, xs)
-            diff = self._diffusion(examples, z_star, xs) if diffusion and cfg.reasoning else cont * 0
+            diff = (self._diffusion(examples, self.diffusion_targets(examples, z_star), xs)
+                    if diffusion and cfg.reasoning else cont * 0)
         total = cont + cfg.lambda_y * out + cfg.lambda_stop * stop + cfg.lambda_diff * diff
         return LossTerms(cont, out, stop, diff, total)
 

@@ -59,8 +59,12 @@ def method_loss(model: UniLaDiR, batch, step: int, total_steps: int):
 
 
 def stage_switch(total_steps: int):
+    """Before each step: separate-stage fixes its encoder at the half; ``target_refresh``
+    copies the encoder into the generator's target snapshot every that many steps."""
     def on_step(model: UniLaDiR, step: int) -> None:
         if model.cfg.schedule == "separate-stage" and step == total_steps // 2:
+            model.fix_encoder()
+        elif model.cfg.target_refresh and step % model.cfg.target_refresh == 0:
             model.fix_encoder()
     return on_step
 
