@@ -606,6 +606,8 @@ def test_target_refresh_gives_the_generator_a_snapshot_and_the_continuation_the_
         config(target_refresh=2, schedule="separate-stage")
     with pytest.raises(ValueError, match="target_refresh"):
         config(target_refresh=-1)
+    with pytest.raises(ValueError, match="target_refresh"):
+        config(target_refresh=2, reasoning=False)
 
 
 def test_fix_encoder_needs_separate_stage():

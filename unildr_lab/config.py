@@ -103,9 +103,9 @@ class UniLaDiRConfig:
                 or self.target_refresh < 0:
             raise ValueError(f"UniLaDiRConfig.target_refresh must be an int >= 0, "
                              f"got {self.target_refresh!r}")
-        if self.target_refresh and self.schedule != "joint":
-            raise ValueError("UniLaDiRConfig.target_refresh needs schedule='joint' (separate-stage "
-                             "fixes its targets once)")
+        if self.target_refresh and (self.schedule != "joint" or not self.reasoning):
+            raise ValueError("UniLaDiRConfig.target_refresh needs schedule='joint' and reasoning=True "
+                             "(separate-stage fixes its targets once; without reasoning there are none)")
         if self.diffusion_samples > 1 and self.generator != "flow":
             raise ValueError(f"UniLaDiRConfig.diffusion_samples={self.diffusion_samples} needs the flow "
                              f"generator: {self.generator} draws no noise, every copy would be the same")
