@@ -53,9 +53,12 @@ def one_draw_without_noise(fields: dict) -> dict:
 
 
 def method_loss(model: UniLaDiR, batch, step: int, total_steps: int):
-    """The joint objective; for separate-stage, stage 1 (first half) trains without diffusion."""
+    """The joint objective; for separate-stage, stage 1 (first half) trains without diffusion,
+    and so do the first ``diffusion_warmup`` steps of a joint run (the encoder learns what the
+    continuation needs before the generator starts chasing it; still joint afterwards)."""
     stage1 = model.cfg.schedule == "separate-stage" and step < total_steps // 2
-    return model.loss(batch, diffusion=not stage1)
+    warm = step < model.cfg.diffusion_warmup
+    return model.loss(batch, diffusion=not (stage1 or warm))
 
 
 def stage_switch(total_steps: int):
