@@ -757,3 +757,21 @@ def test_action_model_rejects_text_output_and_wrong_horizon():
 def test_decode_needs_one_chain_per_example():
     with pytest.raises(ValueError, match="2 chains for 1 examples"):
         model_for().decode(batch((1,)), [torch.zeros(0, Q, DL)] * 2)
+
+
+def test_diffusion_warmup_trains_without_the_diffusion_loss_for_its_steps(float64):
+    """``diffusion_warmup=W``: steps 0..W-1 of a joint run have no diffusion term (the encoder
+    learns the continuation first), step W on the full joint objective; bad values refused."""
+    model = model_for(diffusion_warmup=2)
+    data = batch((1, 2, 3))
+    terms = [runs.method_loss(model, data, step, total_steps=10) for step in range(4)]
+    assert [float(t.diff) for t in terms[:2]] == [0.0, 0.0]
+    assert all(float(t.diff) > 0 for t in terms[2:])
+    plain = runs.method_loss(model_for(), data, 0, total_steps=10)
+    assert float(plain.diff) > 0
+    with pytest.raises(ValueError, match="diffusion_warmup"):
+        config(diffusion_warmup=2, schedule="separate-stage")
+    with pytest.raises(ValueError, match="diffusion_warmup"):
+        config(diffusion_warmup=-1)
+    with pytest.raises(ValueError, match="diffusion_warmup"):
+        config(diffusion_warmup=2, reasoning=False)
