@@ -61,8 +61,10 @@ class UniLaDiRConfig:
     schedule: str = "joint"
     target_refresh: int = 0           # joint only: diffusion targets from an encoder snapshot taken
                                       # every this many steps (0: the live encoder, the paper's)
-    diffusion_warmup: int = 0         # joint only: the first this many steps train without the
-                                      # diffusion loss (0: the paper's; runs.method_loss)
+    diffusion_warmup: int = 0         # the first this many steps train without the diffusion loss
+                                      # (0: the paper's; runs.method_loss; a task preset may set it
+                                      # for all its variants: within separate-stage's first half,
+                                      # and without reasoning, it changes nothing)
     mot: bool = False                 # mixture of transformers: reasoning + action expert (mot.py)
     # losses (paper: lambda_y = 2, lambda = 5)
     lambda_y: float = 2.0
@@ -112,10 +114,6 @@ class UniLaDiRConfig:
                 or self.diffusion_warmup < 0:
             raise ValueError(f"UniLaDiRConfig.diffusion_warmup must be an int >= 0, "
                              f"got {self.diffusion_warmup!r}")
-        if self.diffusion_warmup and (self.schedule != "joint" or not self.reasoning):
-            raise ValueError("UniLaDiRConfig.diffusion_warmup needs schedule='joint' and reasoning=True "
-                             "(separate-stage has its own first stage; without reasoning there is "
-                             "no diffusion loss)")
         if self.diffusion_samples > 1 and self.generator != "flow":
             raise ValueError(f"UniLaDiRConfig.diffusion_samples={self.diffusion_samples} needs the flow "
                              f"generator: {self.generator} draws no noise, every copy would be the same")
