@@ -760,20 +760,20 @@ def test_decode_needs_one_chain_per_example():
 
 
 def test_diffusion_warmup_trains_without_the_diffusion_loss_for_its_steps(float64):
-    """``diffusion_warmup=W``: steps 0..W-1 of a joint run have no diffusion term (the encoder
-    learns the continuation first), step W on the full joint objective; inside separate-stage's
+    """``diffusion_warmup=0.2`` of 10 steps: steps 0 and 1 of a joint run have no diffusion term (the encoder
+    learns the continuation first), step 2 on the full joint objective; inside separate-stage's
     first half it changes nothing; bad values refused."""
-    model = model_for(diffusion_warmup=2)
+    model = model_for(diffusion_warmup=0.2)
     data = batch((1, 2, 3))
     terms = [runs.method_loss(model, data, step, total_steps=10) for step in range(4)]
     assert [float(t.diff) for t in terms[:2]] == [0.0, 0.0]
     assert all(float(t.diff) > 0 for t in terms[2:])
     plain = runs.method_loss(model_for(), data, 0, total_steps=10)
     assert float(plain.diff) > 0
-    sep = model_for(diffusion_warmup=2, schedule="separate-stage")      # inside its first half:
+    sep = model_for(diffusion_warmup=0.2, schedule="separate-stage")      # inside its first half:
     assert [float(runs.method_loss(sep, data, s, total_steps=10).diff) for s in (1, 4, 5)][:2] == [0.0, 0.0]
     assert float(runs.method_loss(sep, data, 5, total_steps=10).diff) > 0
-    config(diffusion_warmup=2, reasoning=False)                           # no diffusion loss anyway
-    for bad in (-1, True, 1.5):
+    config(diffusion_warmup=0.2, reasoning=False)                           # no diffusion loss anyway
+    for bad in (-0.1, True, 1.0, "0.5"):
         with pytest.raises(ValueError, match="diffusion_warmup"):
             config(diffusion_warmup=bad)

@@ -61,10 +61,9 @@ class UniLaDiRConfig:
     schedule: str = "joint"
     target_refresh: int = 0           # joint only: diffusion targets from an encoder snapshot taken
                                       # every this many steps (0: the live encoder, the paper's)
-    diffusion_warmup: int = 0         # the first this many steps train without the diffusion loss
-                                      # (0: the paper's; runs.method_loss; a task preset may set it
-                                      # for all its variants: within separate-stage's first half,
-                                      # and without reasoning, it changes nothing)
+    diffusion_warmup: float = 0.0     # share of the training steps, from the first, trained without
+                                      # the diffusion loss (0: the paper's; runs.method_loss; within
+                                      # separate-stage's first half, or without reasoning: no change)
     mot: bool = False                 # mixture of transformers: reasoning + action expert (mot.py)
     # losses (paper: lambda_y = 2, lambda = 5)
     lambda_y: float = 2.0
@@ -110,9 +109,9 @@ class UniLaDiRConfig:
         if self.target_refresh and (self.schedule != "joint" or not self.reasoning):
             raise ValueError("UniLaDiRConfig.target_refresh needs schedule='joint' and reasoning=True "
                              "(separate-stage fixes its targets once; without reasoning there are none)")
-        if isinstance(self.diffusion_warmup, bool) or not isinstance(self.diffusion_warmup, int) \
-                or self.diffusion_warmup < 0:
-            raise ValueError(f"UniLaDiRConfig.diffusion_warmup must be an int >= 0, "
+        if isinstance(self.diffusion_warmup, bool) or not isinstance(self.diffusion_warmup, (int, float)) \
+                or not 0 <= self.diffusion_warmup < 1:
+            raise ValueError(f"UniLaDiRConfig.diffusion_warmup must be a share of the steps in [0, 1), "
                              f"got {self.diffusion_warmup!r}")
         if self.diffusion_samples > 1 and self.generator != "flow":
             raise ValueError(f"UniLaDiRConfig.diffusion_samples={self.diffusion_samples} needs the flow "

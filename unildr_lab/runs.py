@@ -54,11 +54,11 @@ def one_draw_without_noise(fields: dict) -> dict:
 
 def method_loss(model: UniLaDiR, batch, step: int, total_steps: int):
     """The joint objective; for separate-stage, stage 1 (first half) trains without diffusion,
-    and so do the first ``diffusion_warmup`` steps of any run (joint: the encoder learns what the
-    continuation needs before the generator starts chasing it, and both train together after;
-    docs/tabletop.md says why the tabletop preset sets it)."""
+    and so does the first ``diffusion_warmup`` share of the steps of any run (joint: the encoder
+    learns what the continuation needs before the generator starts chasing it, and both train
+    together after; docs/tabletop.md says why the tabletop preset sets it)."""
     stage1 = model.cfg.schedule == "separate-stage" and step < total_steps // 2
-    warm = step < model.cfg.diffusion_warmup
+    warm = step < round(model.cfg.diffusion_warmup * total_steps)
     return model.loss(batch, diffusion=not (stage1 or warm))
 
 

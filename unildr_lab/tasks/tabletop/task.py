@@ -374,7 +374,7 @@ class Tabletop:
                     max_answer_tokens=1,
                     max_target_tokens=max(8, self.cloud_encoder.n_tokens, self.image_encoder.n_tokens),
                     ode_steps=3, action_steps=10, flow_prediction="clean", action_prediction="clean",
-                    diffusion_samples=4, diffusion_warmup=1000)
+                    diffusion_samples=4, diffusion_warmup=1 / 3)
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant."""
