@@ -130,6 +130,39 @@ def markdown(stored: dict) -> str:
     return "\n".join(out)
 
 
+GAP_TARGET = 25     # points on 2+ hops by which the latent policy should beat `direct` (issue 20)
+
+
+def headline(stored: dict) -> str:
+    """One paragraph for the README: both policies' success, the 2+ hop gap, the zeroed chain's
+    cost, and whether the look-up claim holds, from a stored result."""
+    rows = stored["rows"]
+    seeds = sorted({r["train_seed"] for r in rows})
+
+    def pick(policy, iv="intact"):
+        return sorted((r for r in rows if r["policy"] == policy and r["intervention"] == iv),
+                      key=lambda r: r["train_seed"])
+
+    u, d, z = pick("unildr"), pick("direct"), pick("unildr", "zeroed")
+    both = [s for s in seeds if any(r["train_seed"] == s for r in u) and any(r["train_seed"] == s for r in d)]
+    gap = [100 * (two_plus(next(r for r in u if r["train_seed"] == s))
+                  - two_plus(next(r for r in d if r["train_seed"] == s))) for s in both]
+    cost = ([100 * (a["success"] - b["success"]) for a, b in zip(u, z, strict=True)]
+            if len(z) == len(u) else [])
+    holds = bool(gap) and np.mean(gap) >= GAP_TARGET
+    verdict = ("the latent policy does the relay look-ups that `direct` cannot" if holds else
+               f"the relay look-ups, the method's claim on this toy (`unildr` ahead by {GAP_TARGET}+ "
+               "points on 2+ hops), are not learned yet")
+    spread = "mean ± std over the seeds" if len(seeds) > 1 else "one seed"
+    text = (f"**tabletop** (training seeds {seeds}, {rows[0]['n_rollouts']} held-out rollouts each, "
+            f"{spread}): `unildr` succeeds in {_ms([r['success'] for r in u])}, `direct` in "
+            f"{_ms([r['success'] for r in d])}; on relay scenes of 2+ hops `unildr` − `direct` is "
+            f"{_ms(gap, digits=0)} points")
+    if cost:
+        text += f", and zeroing its chain costs `unildr` {_ms(cost, digits=0)} points"
+    return text + f". So far {verdict}: [docs/tabletop.md](docs/tabletop.md)."
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--unildr", nargs="+", default=["data/checkpoints/tabletop/unildr"])

@@ -53,3 +53,26 @@ def test_a_changed_value_makes_the_check_fail(tmp_path):
 def test_missing_markers_are_named():
     with pytest.raises(ValueError, match="results:start"):
         docs_gen.block("no markers here", "results")
+
+
+def _tabletop_row(policy, seed, success, two_hop, iv="intact"):
+    return {"policy": policy, "train_seed": seed, "intervention": iv, "success": success,
+            "by_hops": {"1": 0.5, "2": two_hop, "3": two_hop}, "n_by_hops": {"1": 10, "2": 10, "3": 10},
+            "n_rollouts": 300}
+
+
+def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
+    """The README's tabletop line: both successes (mean ± std over the seeds), the 2+ hop gap and
+    the zeroed chain's cost as the rows give them, and the claim called met only at +25 points."""
+    rows = [_tabletop_row("unildr", s, 0.6 + 0.1 * s, 0.5) for s in (0, 1)]
+    rows += [_tabletop_row("direct", s, 0.4, 0.2) for s in (0, 1)]
+    rows += [_tabletop_row("unildr", s, 0.1, 0.0, "zeroed") for s in (0, 1)]
+    text = docs_gen.tabletop_headline({"rows": rows})
+    assert "`unildr` succeeds in 0.65 ± 0.05, `direct` in 0.40 ± 0.00" in text
+    assert "`direct` is 30 ± 0 points" in text and "costs `unildr` 55 ± 5 points" in text
+    assert "does the relay look-ups" in text and "not learned" not in text
+    for r in rows:
+        if r["policy"] == "unildr" and r["intervention"] == "intact":
+            r["by_hops"] = {"1": 0.5, "2": 0.3, "3": 0.3}                 # +10 points: not enough
+    text = docs_gen.tabletop_headline({"rows": rows})
+    assert "`direct` is 10 ± 0 points" in text and "not learned yet" in text

@@ -12,6 +12,7 @@ file               block                                rendered from
 README.md          ``results``: the headline table      ``figures/results.json`` (``reproduce``)
 docs/results.md    ``results``: the same table          ``figures/results.json``
 docs/benchmarks.md ``benchmarks``: the benchmark tables ``figures/benchmarks.json`` (``benchmarks/run.py``)
+README.md          ``tabletop``: its headline line      ``figures/tabletop.json``
 docs/tabletop.md   ``tabletop``: the VLA toy's status    ``figures/tabletop.json``
                                                         (``experiments/tabletop_table.py``)
 =================  ===================================  ========================================
@@ -139,6 +140,12 @@ def tabletop_tables(stored: dict) -> str:
             f"`{stored['commit']}`.\n")
 
 
+def tabletop_headline(stored: dict) -> str:
+    """``experiments/tabletop_table.py``'s ``headline()`` of a stored ``tabletop.json``."""
+    script = _script(ROOT / "experiments" / "tabletop_table.py", "_unildr_tabletop_table")
+    return script.headline(stored) + "\n"
+
+
 # --- the files --------------------------------------------------------------------------------
 
 def _rel_links(body: str, depth: int) -> str:
@@ -156,7 +163,9 @@ def targets(root: Path = ROOT) -> dict[Path, dict[str, str]]:
         out[root / "docs" / "results.md"] = {"results": _rel_links(table, 1)}
     tabletop = root / TABLETOP_JSON
     if tabletop.exists():
-        out[root / "docs" / "tabletop.md"] = {"tabletop": tabletop_tables(json.loads(tabletop.read_text()))}
+        stored = json.loads(tabletop.read_text())
+        out[root / "docs" / "tabletop.md"] = {"tabletop": tabletop_tables(stored)}
+        out.setdefault(root / "README.md", {})["tabletop"] = tabletop_headline(stored)
     bench = root / BENCHMARKS_JSON
     if bench.exists():
         out[root / "docs" / "benchmarks.md"] = {"benchmarks": benchmark_tables(json.loads(bench.read_text()))}
