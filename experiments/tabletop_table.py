@@ -130,6 +130,13 @@ def markdown(stored: dict) -> str:
     return "\n".join(out)
 
 
+def _signed(values: list[float]) -> str:
+    """A gap in points, signed: mean ± std over the seeds (the value alone for one seed)."""
+    if len(values) == 1:
+        return f"{values[0]:+.0f}"
+    return f"{np.mean(values):+.0f} ± {np.std(values):.0f}" if values else "-"
+
+
 GAP_TARGET = 25     # points on 2+ hops by which the latent policy should beat `direct` (issue 20)
 
 
@@ -157,7 +164,7 @@ def headline(stored: dict) -> str:
     text = (f"**tabletop** (training seeds {seeds}, {rows[0]['n_rollouts']} held-out rollouts each, "
             f"{spread}): `unildr` succeeds in {_ms([r['success'] for r in u])}, `direct` in "
             f"{_ms([r['success'] for r in d])}; on relay scenes of 2+ hops `unildr` − `direct` is "
-            f"{_ms(gap, digits=0)} points")
+            f"{_signed(gap)} points")
     if cost:
         text += f", and zeroing its chain costs `unildr` {_ms(cost, digits=0)} points"
     return text + f". So far {verdict}: [docs/tabletop.md](docs/tabletop.md)."

@@ -69,10 +69,10 @@ def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
     rows += [_tabletop_row("unildr", s, 0.1, 0.0, "zeroed") for s in (0, 1)]
     text = docs_gen.tabletop_headline({"rows": rows})
     assert "`unildr` succeeds in 0.65 ± 0.05, `direct` in 0.40 ± 0.00" in text
-    assert "`direct` is 30 ± 0 points" in text and "costs `unildr` 55 ± 5 points" in text
+    assert "`direct` is +30 ± 0 points" in text and "costs `unildr` 55 ± 5 points" in text
     assert "does the relay look-ups" in text and "not learned" not in text
     for r in rows:
         if r["policy"] == "unildr" and r["intervention"] == "intact":
             r["by_hops"] = {"1": 0.5, "2": 0.3, "3": 0.3}                 # +10 points: not enough
     text = docs_gen.tabletop_headline({"rows": rows})
-    assert "`direct` is 10 ± 0 points" in text and "not learned yet" in text
+    assert "`direct` is +10 ± 0 points" in text and "not learned yet" in text
