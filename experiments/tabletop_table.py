@@ -113,13 +113,7 @@ def markdown(stored: dict) -> str:
             out.append(f"| {label} | {_ms([r['success'] for r in sel])} | "
                        + " | ".join(_ms([r["by_task"][f] for r in sel]) for f in fams)
                        + f" | {by_h} | {secs} |")
-    gaps = []
-    for s in seeds:
-        u = [r for r in rows if r["policy"] == "unildr" and r["intervention"] == "intact"
-             and r["train_seed"] == s]
-        d = [r for r in rows if r["policy"] == "direct" and r["train_seed"] == s]
-        if u and d:
-            gaps.append(f"seed {s}: {100 * (two_plus(u[0]) - two_plus(d[0])):+.0f}")
+    gaps = [f"seed {s}: {g:+.0f}" for s, g in two_plus_gaps(rows).items()]
     if gaps:
         out += ["", "Relay, 2+ hops, `unildr` minus `direct` (points): " + ", ".join(gaps) + "."]
     rates = stored.get("decisions_per_second")
@@ -128,6 +122,17 @@ def markdown(stored: dict) -> str:
         out += ["", f"Decisions per second at batch size 1 (one thread): `unildr` "
                 f"{_ms(rates['unildr'])}, `direct` {_ms(rates['direct'])}, ratio {_ms(ratio)}."]
     return "\n".join(out)
+
+
+def _by_seed(rows: list[dict], policy: str, intervention: str = "intact") -> dict[int, dict]:
+    """Training seed -> the row of ``policy`` under ``intervention``."""
+    return {r["train_seed"]: r for r in rows if r["policy"] == policy and r["intervention"] == intervention}
+
+
+def two_plus_gaps(rows: list[dict]) -> dict[int, float]:
+    """Training seed -> `unildr` minus `direct` on 2+ hops, in points (seeds with both policies)."""
+    u, d = _by_seed(rows, "unildr"), _by_seed(rows, "direct")
+    return {s: 100 * (two_plus(u[s]) - two_plus(d[s])) for s in sorted(u.keys() & d.keys())}
 
 
 def _signed(values: list[float]) -> str:
@@ -145,25 +150,17 @@ def headline(stored: dict) -> str:
     cost, and whether the look-up claim holds, from a stored result."""
     rows = stored["rows"]
     seeds = sorted({r["train_seed"] for r in rows})
-
-    def pick(policy, iv="intact"):
-        return sorted((r for r in rows if r["policy"] == policy and r["intervention"] == iv),
-                      key=lambda r: r["train_seed"])
-
-    u, d, z = pick("unildr"), pick("direct"), pick("unildr", "zeroed")
-    both = [s for s in seeds if any(r["train_seed"] == s for r in u) and any(r["train_seed"] == s for r in d)]
-    gap = [100 * (two_plus(next(r for r in u if r["train_seed"] == s))
-                  - two_plus(next(r for r in d if r["train_seed"] == s))) for s in both]
-    cost = ([100 * (a["success"] - b["success"]) for a, b in zip(u, z, strict=True)]
-            if len(z) == len(u) else [])
+    u, d, z = _by_seed(rows, "unildr"), _by_seed(rows, "direct"), _by_seed(rows, "unildr", "zeroed")
+    gap = list(two_plus_gaps(rows).values())
+    cost = [100 * (u[s]["success"] - z[s]["success"]) for s in sorted(u.keys() & z.keys())]
     holds = bool(gap) and np.mean(gap) >= GAP_TARGET
     verdict = ("the latent policy does the relay look-ups that `direct` cannot" if holds else
                f"the relay look-ups, the method's claim on this toy (`unildr` ahead by {GAP_TARGET}+ "
                "points on 2+ hops), are not learned yet")
     spread = "mean ± std over the seeds" if len(seeds) > 1 else "one seed"
     text = (f"**tabletop** (training seeds {seeds}, {rows[0]['n_rollouts']} held-out rollouts each, "
-            f"{spread}): `unildr` succeeds in {_ms([r['success'] for r in u])}, `direct` in "
-            f"{_ms([r['success'] for r in d])}; on relay scenes of 2+ hops `unildr` − `direct` is "
+            f"{spread}): `unildr` succeeds in {_ms([r['success'] for r in u.values()])}, `direct` in "
+            f"{_ms([r['success'] for r in d.values()])}; on relay scenes of 2+ hops `unildr` − `direct` is "
             f"{_signed(gap)} points")
     if cost:
         text += f", and zeroing its chain costs `unildr` {_ms(cost, digits=0)} points"
