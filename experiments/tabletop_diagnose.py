@@ -20,6 +20,9 @@ Prints, on ``n`` frames of held-out expert demos (:meth:`Tabletop.sample`):
   keyframe moved over each pad (chance: one in ``relay_pads``); and, per family, the spread
   of the first block z*_1 across scenes against the generator's error on it (a generator
   whose error is larger than the spread cannot tell the scenes' blocks apart).
+  ``--train-scenes`` takes those relay demos from the *training* scenes instead (reset seeds
+  of ``make_demos(..., demo_seed)``, unperturbed): right there and wrong on held-out scenes
+  means the look-ups were memorised scene by scene, not learned (too few distinct scenes).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from unildr_lab.chain import Example, Step
 from unildr_lab.runs import load_run
 from unildr_lab.sampler import _sample_block, decode, generate, generate_chain, start_prefix
 from unildr_lab.seeds import HELD_OUT_SEED
-from unildr_lab.tasks.tabletop.config import eval_scene_seed
+from unildr_lab.tasks.tabletop.config import _DEMO_SEED_STRIDE, eval_scene_seed
 from unildr_lab.tasks.tabletop.expert import imagined_hops, run_expert
 from unildr_lab.tasks.tabletop.families import relay_path
 from unildr_lab.tasks.tabletop.scene import PAD_SIZE
@@ -54,22 +57,25 @@ def _share(err: np.ndarray) -> str:
     return f"{np.mean(err <= PAD_SIZE / 2):.2f}" if len(err) else "-"
 
 
-def _first_frames(task, family: str, n: int, data_seed: int):
-    """Examples at tau0 = 0 of the first ``n`` successful held-out expert demos of ``family``."""
+def _first_frames(task, family: str, n: int, data_seed: int, train: bool = False):
+    """Examples at tau0 = 0 of the first ``n`` successful held-out expert demos of ``family``
+    (``train``: of the training demos' scenes, reset seeds as :func:`.expert.make_demos`)."""
     env, demos, i = TabletopEnv(task.sim_config), [], 0
-    while len(demos) < n and i < 10 * n:
-        d = run_expert(env, eval_scene_seed(data_seed, i), family)
+    limit = min(10 * n, task.cfg.demos_per_family) if train else 10 * n
+    while len(demos) < n and i < limit:
+        seed = task.cfg.demo_seed * _DEMO_SEED_STRIDE + i if train else eval_scene_seed(data_seed, i)
+        d = run_expert(env, seed, family)
         i += 1
         if d.success:
             demos.append(d)
     return demos, [task.example_from_demo(d, 0, 1, 0) for d in demos]
 
 
-def hop_blocks(model, task, n: int, data_seed: int) -> None:
+def hop_blocks(model, task, n: int, data_seed: int, train: bool = False) -> None:
     """The ``--hops`` measures (see the module docstring)."""
     cfg, hm = model.cfg, task.cfg.hop_modalities
     g = torch.Generator().manual_seed(0)
-    demos, exs = _first_frames(task, "relay", n, data_seed)
+    demos, exs = _first_frames(task, "relay", n, data_seed, train)
     right: dict[tuple[int, int], list[tuple[bool, bool]]] = defaultdict(list)
     with torch.no_grad():
         for d, ex in zip(demos, exs, strict=True):
@@ -98,12 +104,12 @@ def hop_blocks(model, task, n: int, data_seed: int) -> None:
                         for z in (free[k] if len(free) > k else forced, forced)]
                 right[(scene.hops, j + 1)].append(tuple(near))
     print(f"relay hop blocks nearest the right pad's (chance {1 / task.sim_config.relay_pads:.2f}), "
-          f"free / teacher-forced:")
+          f"free / teacher-forced, {'training' if train else 'held-out'} scenes:")
     for (h, j), v in sorted(right.items()):
         a = np.array(v, dtype=float).mean(0)
         print(f"  {h} hop{'s' if h > 1 else ''}, block {j}: {a[0]:.2f} / {a[1]:.2f} (n={len(v)})")
     for family in task.cfg.families:
-        _, exs = _first_frames(task, family, n, data_seed)
+        _, exs = _first_frames(task, family, n, data_seed, train)
         with torch.no_grad():
             z1 = torch.stack([z[0] for z in model.encode(exs)]).flatten(1)              # (n, Q * d)
             pre = start_prefix(model, exs, [z[:0] for z in model.encode(exs)])
@@ -122,6 +128,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--data-seed", type=int, default=HELD_OUT_SEED)
     ap.add_argument("--hops", type=int, default=0,
                     help="relay demos for the hop-block measures (0: skip them)")
+    ap.add_argument("--train-scenes", action="store_true",
+                    help="take the --hops demos from the training scenes (memorisation check)")
     ap.add_argument("--ode-steps", type=int, default=None,
                     help="Euler steps per thought block (default: the model's ode_steps)")
     args = ap.parse_args(argv)
@@ -169,7 +177,7 @@ def main(argv: list[str] | None = None) -> None:
         for name, parts in by.items():
             print(f"relay, heading for carry ({name} chain): " + ", ".join(parts))
     if args.hops and model.cfg.reasoning:
-        hop_blocks(model, task, args.hops, args.data_seed)
+        hop_blocks(model, task, args.hops, args.data_seed, args.train_scenes)
 
 
 if __name__ == "__main__":

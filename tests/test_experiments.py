@@ -114,3 +114,16 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
     assert "(batch 4)" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V"):
         step_time.main(["x.grid=3"])
+
+
+def test_tabletop_diagnosis_on_training_scenes_uses_the_training_demos_scenes(tiny_tabletop_runs, capsys):
+    from unildr_lab.runs import load_run
+
+    diagnose = load_script("tabletop_diagnose")
+    _, task, _ = load_run(tiny_tabletop_runs / "unildr")
+    demos, _ = diagnose._first_frames(task, "relay", 2, 0, train=True)
+    assert demos and {d.seed for d in demos} <= set(range(task.cfg.demos_per_family))  # demo_seed 0
+    held_out, _ = diagnose._first_frames(task, "relay", 2, 0)
+    assert not {d.seed for d in held_out} & {d.seed for d in task.demos}
+    diagnose.main([str(tiny_tabletop_runs / "unildr"), "--n", "4", "--hops", "2", "--train-scenes"])
+    assert "free / teacher-forced, training scenes:" in capsys.readouterr().out
