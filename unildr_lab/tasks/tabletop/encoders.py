@@ -164,6 +164,7 @@ class PaletteCloudEncoder:
         colour = torch.eye(C).repeat_interleave(L, dim=0)                                 # (LC, C)
         level = torch.eye(L)[:, 1:].repeat(C, 1)                                          # (LC, L-1)
         self.identity = torch.cat((colour, level), dim=1)                                 # (LC, C+L-1)
+        self._refs_np, self._identity_np = self.refs.numpy(), self.identity.numpy()
         self.per_colour, self.objects = per_colour or objects, objects
         self.n_objects = len(PALETTE)
         if objects:
@@ -182,46 +183,56 @@ class PaletteCloudEncoder:
             raise ValueError(f"cloud must be (N, 6) = (xyz, rgb), got {cloud.shape}")
         C, L = len(self.refs), self.LEVELS
         n_groups = L * C
-        pts = torch.as_tensor(np.asarray(cloud, dtype=np.float32))                       # (N, 6)
+        pts = np.asarray(cloud, dtype=np.float32)                                        # (N, 6)
         xyz = pts[:, :3]
-        colour = torch.cdist(pts[:, 3:], self.refs).argmin(1)                             # (N,)
-        marker = (xyz[:, 2] - MARKER_Z).abs() <= self.MARKER_TOL                          # (N,)
-        level = torch.where(xyz[:, 2] < self.FLAT_Z, 0, torch.where(marker, 1, 2))        # (N,) 0/1/2
-        group = L * colour + level                                                        # (N,)
-        count = torch.zeros(n_groups).index_add_(0, group, torch.ones(len(group)))        # (LC,)
-        n = count.clamp(min=1)[:, None]
-        mean = torch.zeros(n_groups, 3).index_add_(0, group, xyz) / n                      # (LC, 3)
-        sq = torch.zeros(n_groups, 2).index_add_(0, group, xyz[:, :2] ** 2) / n
-        std = (sq - mean[:, :2] ** 2).clamp(min=0).sqrt()                                 # (LC, 2)
-        idx = group[:, None]
-        zmin = torch.zeros(n_groups, 1).scatter_reduce_(0, idx, xyz[:, 2:3], "amin", include_self=False)
-        zmax = torch.zeros(n_groups, 1).scatter_reduce_(0, idx, xyz[:, 2:3], "amax", include_self=False)
-        present = (count > 0).float()[:, None]
-        g = torch.zeros(3) if grasp_point is None else torch.as_tensor(np.asarray(grasp_point, np.float32))
-        rel = 4 * (mean - g)                                                              # (LC, 3)
-        feats = torch.cat((present, count[:, None] / 32, mean, zmin, zmax, std, rel), dim=1)  # (LC, 12)
-        tokens = torch.cat((feats * present, self.identity), dim=1)                      # (LC, 12+C+L-1)
+        refs = self._refs_np
+        colour = ((pts[:, None, 3:] - refs[None]) ** 2).sum(-1).argmin(1)               # (N,)
+        marker = np.abs(xyz[:, 2] - np.float32(MARKER_Z)) <= self.MARKER_TOL             # (N,)
+        level = np.where(xyz[:, 2] < self.FLAT_Z, 0, np.where(marker, 1, 2))             # (N,) 0/1/2
+        group = L * colour + level                                                       # (N,)
+        count = np.bincount(group, minlength=n_groups).astype(np.float64)                # (LC,)
+        n = np.maximum(count, 1)[:, None]
+        sums = np.stack([np.bincount(group, w, n_groups) for w in
+                         (xyz[:, 0], xyz[:, 1], xyz[:, 2], xyz[:, 0] ** 2, xyz[:, 1] ** 2)], 1) / n  # (LC, 5)
+        mean = sums[:, :3]                                                               # (LC, 3)
+        std = np.sqrt(np.maximum(sums[:, 3:] - mean[:, :2] ** 2, 0))                     # (LC, 2)
+        order = np.lexsort((xyz[:, 2], group))                          # by group, then z
+        g_sorted = group[order]
+        first = np.searchsorted(g_sorted, np.arange(n_groups))                           # (LC,)
+        last = np.searchsorted(g_sorted, np.arange(n_groups), side="right") - 1
+        z_sorted = xyz[order, 2]
+        present = count > 0
+        zmin = np.where(present, z_sorted[np.minimum(first, len(z_sorted) - 1)], 0)[:, None]
+        zmax = np.where(present, z_sorted[np.maximum(last, 0)], 0)[:, None]
+        g = np.zeros(3) if grasp_point is None else np.asarray(grasp_point, np.float64)
+        rel = 4 * (mean - g)                                                             # (LC, 3)
+        feats = np.concatenate((present[:, None], count[:, None] / 32, mean, zmin, zmax, std, rel), 1)
+        feats = (feats * present[:, None]).astype(np.float32)                            # (LC, 12)
         if not self.per_colour:
-            return tokens
+            return torch.from_numpy(np.concatenate((feats, self._identity_np), 1))        # (LC, 12+C+L-1)
         if self.objects:     # the palette colours only: [present, x, y] per level, the raised z and rel
             P = self.n_objects
-            f = (feats * present).reshape(C, L, 12)[:P]                                   # (P, L, 12)
-            xy = f[:, :, [0, 2, 3]].reshape(P, 3 * L)                                     # (P, 3L)
+            f = feats.reshape(C, L, 12)[:P]                                              # (P, L, 12)
+            xy = f[:, :, [0, 2, 3]].reshape(P, 3 * L)                                    # (P, 3L)
             # relations a semantic encoder reads off the scene: which colour's marker lies on
             # each pad (the relay pointer), and whether a block is over the pad
-            pad, block = f[:, 0, [2, 3]], f[:, 2, [2, 3]]                                # (P, 2) each
-            has_pad, has_block = f[:, 0, 0] > 0, f[:, 2, 0] > 0                            # (P,) each
-            inside = lambda q: (q[None] - pad[:, None]).abs().amax(-1) <= PAD_SIZE / 2  # noqa: E731
+            pad, block = f[:, 0, 2:4], f[:, 2, 2:4]                                      # (P, 2) each
+            has_pad, has_block = f[:, 0, 0] > 0, f[:, 2, 0] > 0                          # (P,) each
+
+            def inside(q):  # (P pads, len q): q lies on the pad
+                return np.abs(q[None] - pad[:, None]).max(-1) <= PAD_SIZE / 2
+
             # read off the marker *points* (not the marker groups' means: two pads may carry
             # markers of one colour, whose points then share a group)
             mk = (level == 1) & (colour < P)                                             # (N,)
             on = inside(xyz[mk, :2]) & has_pad[:, None]                                  # (P pads, N_m)
-            marker_on = (on.float() @ F.one_hot(colour[mk], P).float() > 0).float()      # (P pads, P colours)
-            occupied = (inside(block) & has_block[None]).any(1) & has_pad             # (P,)
-            return torch.cat((xy, f[:, 2, 4:5], f[:, 2, 9:12], torch.eye(P), marker_on,
-                              occupied.float()[:, None]), dim=1)                         # (P, 3L+4+2P+1)
+            marker_on = (on.astype(np.float32) @ np.eye(P, dtype=np.float32)[colour[mk]] > 0)  # (P, P)
+            occupied = (inside(block) & has_block[None]).any(1) & has_pad               # (P,)
+            return torch.from_numpy(np.concatenate(
+                (xy, f[:, 2, 4:5], f[:, 2, 9:12], np.eye(P, dtype=np.float32), marker_on.astype(np.float32),
+                 occupied.astype(np.float32)[:, None]), 1))                              # (P, 3L+4+2P+1)
         # colour c's three groups side by side, one identity
-        return torch.cat(((feats * present).reshape(C, L * 12), self.identity[0::L, :C]), dim=1)  # (C, 36+C)
+        return torch.from_numpy(np.concatenate((feats.reshape(C, L * 12), self._identity_np[0::L, :C]), 1))
 
 
 class Standardiser:

@@ -179,15 +179,19 @@ def render(scene: Scene, size: int = 32) -> np.ndarray:
     return img.reshape(size, size, 3)
 
 
-def _sample_box_surface(rng, lo, hi, n):
-    """n points (n, 3) uniform over the top and four sides of the box ``[lo, hi]`` (3,)."""
-    ext = hi - lo  # (3,)
-    areas = np.array([ext[0] * ext[1], *(2 * [ext[1] * ext[2]]), *(2 * [ext[0] * ext[2]])])
-    face = rng.choice(5, size=n, p=areas / areas.sum())  # (n,) top, -x, +x, -y, +y
-    p = lo + rng.random((n, 3)) * ext  # (n, 3)
-    p[face == 0, 2] = hi[2]
-    p[face == 1, 0], p[face == 2, 0] = lo[0], hi[0]
-    p[face == 3, 1], p[face == 4, 1] = lo[1], hi[1]
+def _sample_box_surfaces(rng, lo, hi, counts):
+    """``counts[k]`` points uniform over the top and four sides of each box ``[lo_k, hi_k]``
+    (lo, hi (K, 3); counts (K,)): ``(sum counts, 3)``, box by box."""
+    box = np.repeat(np.arange(len(counts)), counts)                           # (n,)
+    ext = hi - lo                                                             # (K, 3)
+    areas = np.c_[ext[:, 0] * ext[:, 1], ext[:, 1] * ext[:, 2], ext[:, 1] * ext[:, 2],
+                  ext[:, 0] * ext[:, 2], ext[:, 0] * ext[:, 2]]                # (K, 5) top, -x, +x, -y, +y
+    cdf = np.cumsum(areas, 1) / areas.sum(1, keepdims=True)                   # (K, 5)
+    face = (rng.random(len(box))[:, None] >= cdf[box, :4]).sum(1)             # (n,) 0..4
+    p = lo[box] + rng.random((len(box), 3)) * ext[box]                        # (n, 3)
+    p[face == 0, 2] = hi[box[face == 0], 2]
+    for f, axis, side in ((1, 0, lo), (2, 0, hi), (3, 1, lo), (4, 1, hi)):
+        p[face == f, axis] = side[box[face == f], axis]
     return p
 
 
@@ -197,8 +201,9 @@ def point_cloud(scene: Scene, n_points: int = 256, seed: int = 0) -> np.ndarray:
     The budget is split by fixed weights (table 3, each pad 1, each relay marker 0.5, each
     block 2, gripper 2; the rounding remainder goes to the table), so small objects are always
     represented; table points inside a pad take the pad's colour. A marker's points lie on its
-    top face (z = MARKER_Z) in the colour of the pad it names. Points are then shuffled.
-    Deterministic given ``(scene, n_points, seed)``.
+    top face (z = MARKER_Z) in the colour of the pad it names. Block and gripper points lie
+    on each box's top and four sides (area-weighted; the gripper's budget is spread over its
+    parts at random). Points are then shuffled. Deterministic given ``(scene, n_points, seed)``.
     """
     if not isinstance(scene, Scene):
         raise ValueError(f"point_cloud: scene must be a Scene, got {type(scene).__name__}")
@@ -207,42 +212,34 @@ def point_cloud(scene: Scene, n_points: int = 256, seed: int = 0) -> np.ndarray:
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"point_cloud: seed must be a non-negative int, got {seed!r}")
     rng = np.random.default_rng(int(seed))
+    M, N = scene.n_pads, scene.n_blocks
     marked = np.flatnonzero(scene.pad_marker >= 0)  # (M',) pads with a marker
-    weights = np.r_[np.ones(scene.n_pads), np.full(scene.n_blocks, 2.0), 2.0,
-                    np.full(len(marked), 0.5)]  # pads, blocks, gripper, markers
+    weights = np.r_[np.ones(M), np.full(N, 2.0), 2.0, np.full(len(marked), 0.5)]  # pads, blocks, gripper, markers
     counts = np.floor(n_points * weights / (weights.sum() + 3.0)).astype(int)
     n_table = n_points - counts.sum()
-    pts, cols = [], []
-    table = np.c_[rng.random((n_table, 2)), np.zeros(n_table)]  # (n_table, 3)
-    table_rgb = np.tile(TABLE_RGB, (n_table, 1))
-    for m in range(scene.n_pads):
-        inside = (np.abs(table[:, :2] - scene.pad_pos[m]) <= PAD_SIZE / 2).all(1)
-        table_rgb[inside] = PALETTE[scene.pad_colour[m]]
-    pts.append(table)
-    cols.append(table_rgb)
-    for m in range(scene.n_pads):
-        c = counts[m]
-        xy = scene.pad_pos[m] + (rng.random((c, 2)) - 0.5) * PAD_SIZE  # (c, 2)
-        pts.append(np.c_[xy, np.zeros(c)])
-        cols.append(np.tile(PALETTE[scene.pad_colour[m]], (c, 1)))
-    for i in range(scene.n_blocks):
-        c = counts[scene.n_pads + i]
-        b = scene.block_pos[i]
-        pts.append(_sample_box_surface(rng, b - HALF, b + HALF, c))
-        cols.append(np.tile(PALETTE[scene.block_colour[i]], (c, 1)))
+    c_pad, c_block, n_grip, c_mark = counts[:M], counts[M:M + N], counts[M + N], counts[M + N + 1:]
+    table = np.c_[rng.random((n_table, 2)), np.zeros(n_table)]                 # (n_table, 3)
+    inside = (np.abs(table[None, :, :2] - scene.pad_pos[:, None]) <= PAD_SIZE / 2).all(2)  # (M, n_table)
+    table_rgb = np.tile(TABLE_RGB, (n_table, 1))                              # (n_table, 3)
+    if M:   # a table point inside pads takes the last pad's colour
+        last = M - 1 - inside[::-1].argmax(0)                                  # (n_table,)
+        table_rgb = np.where(inside.any(0)[:, None], PALETTE[scene.pad_colour][last], table_rgb)
+    # pads and markers: flat squares at their pads' centres
+    pad_xy = np.repeat(scene.pad_pos, c_pad, 0) + (rng.random((c_pad.sum(), 2)) - 0.5) * PAD_SIZE
+    mark_xy = np.repeat(scene.pad_pos[marked], c_mark, 0) + (rng.random((c_mark.sum(), 2)) - 0.5) * MARKER_SIZE
+    # blocks (world frame) and gripper parts (gripper frame), sampled together
     g_lo, g_hi, g_rgb = gripper_boxes(scene)
-    n_grip = counts[scene.n_pads + scene.n_blocks]
-    per_part = np.bincount(rng.choice(len(g_lo), size=n_grip), minlength=len(g_lo))
-    for j, c in enumerate(per_part):  # about an equal share of points per part
-        local = _sample_box_surface(rng, g_lo[j], g_hi[j], c)  # (c, 3) gripper frame
-        pts.append(scene.gripper_pos + local @ rot_z(scene.gripper_yaw).T)
-        cols.append(np.tile(g_rgb[j], (c, 1)))
-    for j, m in enumerate(marked):
-        c = counts[scene.n_pads + scene.n_blocks + 1 + j]
-        xy = scene.pad_pos[m] + (rng.random((c, 2)) - 0.5) * MARKER_SIZE  # (c, 2)
-        pts.append(np.c_[xy, np.full(c, MARKER_Z)])
-        cols.append(np.tile(PALETTE[scene.pad_colour[scene.pad_marker[m]]], (c, 1)))
-    cloud = np.c_[np.concatenate(pts), np.concatenate(cols)].astype(np.float32)  # (n, 6)
+    per_part = np.bincount(rng.choice(len(g_lo), size=n_grip), minlength=len(g_lo))  # (G,)
+    surf = _sample_box_surfaces(rng, np.concatenate([scene.block_pos - HALF, g_lo]),
+                                np.concatenate([scene.block_pos + HALF, g_hi]), np.r_[c_block, per_part])
+    nb = c_block.sum()
+    grip = scene.gripper_pos + surf[nb:] @ rot_z(scene.gripper_yaw).T          # (n_grip, 3)
+    xyz = np.concatenate([table, np.c_[pad_xy, np.zeros(len(pad_xy))], surf[:nb], grip,
+                          np.c_[mark_xy, np.full(len(mark_xy), MARKER_Z)]])
+    rgb = np.concatenate([table_rgb, np.repeat(PALETTE[scene.pad_colour], c_pad, 0),
+                          np.repeat(PALETTE[scene.block_colour], c_block, 0), np.repeat(g_rgb, per_part, 0),
+                          np.repeat(PALETTE[scene.pad_colour[scene.pad_marker[marked]]], c_mark, 0)])
+    cloud = np.c_[xyz, rgb].astype(np.float32)                                 # (n, 6)
     return cloud[rng.permutation(n_points)]
 
 
