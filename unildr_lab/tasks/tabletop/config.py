@@ -28,7 +28,13 @@ class TabletopTaskConfig:
     """Everything that defines the data and the frozen encoders (JSON-able; rebuilds the task).
 
     families:          task families used for training and evaluation.
-    demos_per_family:  expert demos per family (paper: 100 per RLBench task).
+    demos_per_family:  expert demos per family (the paper has 100 per RLBench task). The
+                       toy has 1000: with 100 relay scenes the latent policy learned each
+                       training scene's look-ups and none of the held-out ones (right in
+                       0.92-1.00 of training scenes' hop blocks, chance on held-out ones;
+                       ``experiments/tabletop_diagnose.py --hops 40 --train-scenes``); a
+                       look-up keyed by a computed value generalises only from many scenes,
+                       as pointer-chase's from its thousand grids (docs/tabletop.md).
     demo_seed:         ``make_demos`` seed of the training demos (reset seeds < 10^12).
     demo_noise:        perturbation of the training demos (DART; std as a fraction of the
                        step limit, :func:`.expert.run_expert`); demos that end unsuccessful are
@@ -82,7 +88,7 @@ class TabletopTaskConfig:
     """
 
     families: tuple[str, ...] = ("pick_place", "stack", "relay")
-    demos_per_family: int = 100
+    demos_per_family: int = 1000
     demo_seed: int = 0
     demo_noise: float = 0.3
     image_size: int = 32
