@@ -143,6 +143,7 @@ def _signed(values: list[float]) -> str:
 
 
 GAP_TARGET = 25     # points on 2+ hops by which the latent policy should beat `direct` (issue 20)
+SEED_GAP_TARGET = 10  # ... and at every training seed at least this many
 
 
 def headline(stored: dict) -> str:
@@ -153,10 +154,10 @@ def headline(stored: dict) -> str:
     u, d, z = _by_seed(rows, "unildr"), _by_seed(rows, "direct"), _by_seed(rows, "unildr", "zeroed")
     gap = list(two_plus_gaps(rows).values())
     cost = [100 * (u[s]["success"] - z[s]["success"]) for s in sorted(u.keys() & z.keys())]
-    holds = bool(gap) and np.mean(gap) >= GAP_TARGET
+    holds = bool(gap) and np.mean(gap) >= GAP_TARGET and min(gap) >= SEED_GAP_TARGET
     verdict = ("the latent policy does the relay look-ups that `direct` cannot" if holds else
                f"the relay look-ups, the method's claim on this toy (`unildr` ahead by {GAP_TARGET}+ "
-               "points on 2+ hops), are not learned yet")
+               f"points on 2+ hops, {SEED_GAP_TARGET}+ at every seed), are not learned yet")
     spread = "mean ± std over the seeds" if len(seeds) > 1 else "one seed"
     text = (f"**tabletop** (training seeds {seeds}, {rows[0]['n_rollouts']} held-out rollouts each, "
             f"{spread}): `unildr` succeeds in {_ms([r['success'] for r in u.values()])}, `direct` in "
@@ -164,7 +165,7 @@ def headline(stored: dict) -> str:
             f"{_signed(gap)} points")
     if cost:
         text += f", and zeroing its chain costs `unildr` {_ms(cost, digits=0)} points"
-    return text + f". So far {verdict}: [docs/tabletop.md](docs/tabletop.md)."
+    return text + f". So {verdict}: [docs/tabletop.md](docs/tabletop.md)."
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -63,7 +63,8 @@ def _tabletop_row(policy, seed, success, two_hop, iv="intact"):
 
 def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
     """The README's tabletop line: both successes (mean ± std over the seeds), the 2+ hop gap and
-    the zeroed chain's cost as the rows give them, and the claim called met only at +25 points."""
+    the zeroed chain's cost as the rows give them, and the claim called met only at +25 points
+    on average and +10 at every seed."""
     rows = [_tabletop_row("unildr", s, 0.6 + 0.1 * s, 0.5) for s in (0, 1)]
     rows += [_tabletop_row("direct", s, 0.4, 0.2) for s in (0, 1)]
     rows += [_tabletop_row("unildr", s, 0.1, 0.0, "zeroed") for s in (0, 1)]
@@ -76,3 +77,8 @@ def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
             r["by_hops"] = {"1": 0.5, "2": 0.3, "3": 0.3}                 # +10 points: not enough
     text = docs_gen.tabletop_headline({"rows": rows})
     assert "`direct` is +10 ± 0 points" in text and "not learned yet" in text
+    for r in rows:      # +50 and +5 points: the mean is enough, one seed is not
+        if r["policy"] == "unildr" and r["intervention"] == "intact":
+            r["by_hops"] = {"1": 0.5, "2": 0.7, "3": 0.7} if r["train_seed"] == 0 else {"1": 0.5, "2": 0.25, "3": 0.25}
+    text = docs_gen.tabletop_headline({"rows": rows})
+    assert "`direct` is +27 ± 22 points" in text and "not learned yet" in text
