@@ -156,8 +156,8 @@ def headline(stored: dict) -> str:
     cost = [100 * (u[s]["success"] - z[s]["success"]) for s in sorted(u.keys() & z.keys())]
     holds = bool(gap) and np.mean(gap) >= GAP_TARGET and min(gap) >= SEED_GAP_TARGET
     verdict = ("the latent policy does the relay look-ups that `direct` cannot" if holds else
-               f"the relay look-ups, the method's claim on this toy (`unildr` ahead by {GAP_TARGET}+ "
-               f"points on 2+ hops, {SEED_GAP_TARGET}+ at every seed), are not learned yet")
+               f"the method's claim on this toy (`unildr` ahead by {GAP_TARGET}+ points on 2+ hops, "
+               f"{SEED_GAP_TARGET}+ at every seed) does not hold yet")
     spread = "mean ± std over the seeds" if len(seeds) > 1 else "one seed"
     text = (f"**tabletop** (training seeds {seeds}, {rows[0]['n_rollouts']} held-out rollouts each, "
             f"{spread}): `unildr` succeeds in {_ms([r['success'] for r in u.values()])}, `direct` in "

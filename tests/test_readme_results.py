@@ -71,14 +71,14 @@ def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
     text = docs_gen.tabletop_headline({"rows": rows})
     assert "`unildr` succeeds in 0.65 ± 0.05, `direct` in 0.40 ± 0.00" in text
     assert "`direct` is +30 ± 0 points" in text and "costs `unildr` 55 ± 5 points" in text
-    assert "does the relay look-ups" in text and "not learned" not in text
+    assert "does the relay look-ups" in text and "does not hold" not in text
     for r in rows:
         if r["policy"] == "unildr" and r["intervention"] == "intact":
             r["by_hops"] = {"1": 0.5, "2": 0.3, "3": 0.3}                 # +10 points: not enough
     text = docs_gen.tabletop_headline({"rows": rows})
-    assert "`direct` is +10 ± 0 points" in text and "not learned yet" in text
+    assert "`direct` is +10 ± 0 points" in text and "does not hold yet" in text
     for r in rows:      # +50 and +5 points: the mean is enough, one seed is not
         if r["policy"] == "unildr" and r["intervention"] == "intact":
             r["by_hops"] = {"1": 0.5, "2": 0.7, "3": 0.7} if r["train_seed"] == 0 else {"1": 0.5, "2": 0.25, "3": 0.25}
     text = docs_gen.tabletop_headline({"rows": rows})
-    assert "`direct` is +27 ± 22 points" in text and "not learned yet" in text
+    assert "`direct` is +27 ± 22 points" in text and "does not hold yet" in text
