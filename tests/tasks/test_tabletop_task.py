@@ -75,6 +75,17 @@ def test_config_round_trips_and_rejects_bad_values(task):
             Tabletop(**bad)
 
 
+def test_demos_per_family_takes_one_count_per_family():
+    task = Tabletop(**{**TINY_TASK, "demos_per_family": [1, 2, 3]})
+    assert task.cfg.demos_per_family == (1, 2, 3) and task.cfg.demos("relay") == 3
+    made = [d.family for d in task.demos]          # failed (perturbed) demos are dropped
+    assert made.count("pick_place") <= 1 and made.count("stack") <= 2 and 1 <= made.count("relay") <= 3
+    assert {d.seed for d in task.demos if d.family == "relay"} <= {0, 1, 2}
+    for bad in ((1, 2), (1, 0, 2), (1, 2, 2.5), (1, True, 2), 0, "3", 2_000_000):
+        with pytest.raises(ValueError, match="demos_per_family"):
+            Tabletop(**{**TINY_TASK, "demos_per_family": bad})
+
+
 def test_default_step_limits_leave_room_for_the_expert():
     cfg = TabletopTaskConfig()
     assert len(cfg.max_steps) == len(cfg.families)

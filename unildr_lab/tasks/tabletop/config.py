@@ -28,7 +28,8 @@ class TabletopTaskConfig:
     """Everything that defines the data and the frozen encoders (JSON-able; rebuilds the task).
 
     families:          task families used for training and evaluation.
-    demos_per_family:  expert demos per family (the paper has 100 per RLBench task). The
+    demos_per_family:  expert demos per family, or one count per family (same order; the
+                       paper has 100 per RLBench task). The
                        toy has 1000: with 100 relay scenes the latent policy learned each
                        training scene's look-ups and none of the held-out ones (right in
                        0.92-1.00 of training scenes' hop blocks, chance on held-out ones;
@@ -88,7 +89,7 @@ class TabletopTaskConfig:
     """
 
     families: tuple[str, ...] = ("pick_place", "stack", "relay")
-    demos_per_family: int = 1000
+    demos_per_family: int | tuple[int, ...] = 1000
     demo_seed: int = 0
     demo_noise: float = 0.3
     image_size: int = 32
@@ -142,7 +143,19 @@ class TabletopTaskConfig:
         if len(self.max_steps) != len(self.families) or min(self.max_steps) < 1:
             raise ValueError(f"max_steps needs one positive limit per family ({len(self.families)}), "
                              f"got {self.max_steps}")
-        for name in ("demos_per_family", "image_size", "patch", "image_width", "cloud_points",
+        if isinstance(self.demos_per_family, list | tuple):
+            self.demos_per_family = tuple(self.demos_per_family)
+            if len(self.demos_per_family) != len(self.families) or any(
+                    isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in self.demos_per_family):
+                raise ValueError(f"demos_per_family needs a positive int, or one per family "
+                                 f"({len(self.families)}), got {self.demos_per_family}")
+        elif isinstance(self.demos_per_family, bool) or not isinstance(self.demos_per_family, int) \
+                or self.demos_per_family < 1:
+            raise ValueError(f"demos_per_family must be a positive int or one per family, "
+                             f"got {self.demos_per_family!r}")
+        if max(self.demos(f) for f in self.families) > _DEMO_SEED_STRIDE:
+            raise ValueError(f"demos_per_family must be at most {_DEMO_SEED_STRIDE} (demo seeds would overlap)")
+        for name in ("image_size", "patch", "image_width", "cloud_points",
                      "cloud_grid", "cloud_width", "action_horizon", "reason_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -166,6 +179,13 @@ class TabletopTaskConfig:
             raise ValueError(f"image_size={self.image_size} must be a multiple of patch={self.patch}")
         if self.cloud_points < 16:
             raise ValueError(f"cloud_points must be >= 16, got {self.cloud_points}")
+
+
+    def demos(self, family: str) -> int:
+        """The number of expert demos of ``family`` (``demos_per_family``, or its entry)."""
+        if isinstance(self.demos_per_family, tuple):
+            return self.demos_per_family[self.families.index(family)]
+        return self.demos_per_family
 
 
 @dataclass(frozen=True)

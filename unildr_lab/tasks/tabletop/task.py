@@ -244,7 +244,7 @@ class Tabletop:
             if self._data_key not in _TRAINING_DATA:
                 c = self.cfg
                 demos = [d for f in c.families
-                         for d in make_demos(f, c.demos_per_family, c.demo_seed, self.sim_config,
+                         for d in make_demos(f, c.demos(f), c.demo_seed, self.sim_config,
                                              c.demo_noise) if d.success]
                 pairs = np.array([(i, t) for i, d in enumerate(demos) for t in range(d.T)],
                                  dtype=np.int64)
