@@ -79,6 +79,7 @@ def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
     assert "`direct` is +10 ± 0 points" in text and "does not hold yet" in text
     for r in rows:      # +50 and +5 points: the mean is enough, one seed is not
         if r["policy"] == "unildr" and r["intervention"] == "intact":
-            r["by_hops"] = {"1": 0.5, "2": 0.7, "3": 0.7} if r["train_seed"] == 0 else {"1": 0.5, "2": 0.25, "3": 0.25}
+            two = 0.7 if r["train_seed"] == 0 else 0.25
+            r["by_hops"] = {"1": 0.5, "2": two, "3": two}
     text = docs_gen.tabletop_headline({"rows": rows})
     assert "`direct` is +27 ± 22 points" in text and "does not hold yet" in text

@@ -154,7 +154,8 @@ class TabletopTaskConfig:
             raise ValueError(f"demos_per_family must be a positive int or one per family, "
                              f"got {self.demos_per_family!r}")
         if max(self.demos(f) for f in self.families) > _DEMO_SEED_STRIDE:
-            raise ValueError(f"demos_per_family must be at most {_DEMO_SEED_STRIDE} (demo seeds would overlap)")
+            raise ValueError(f"demos_per_family must be at most {_DEMO_SEED_STRIDE} "
+                             "(demo seeds would overlap)")
         for name in ("image_size", "patch", "image_width", "cloud_points",
                      "cloud_grid", "cloud_width", "action_horizon", "reason_every"):
             v = getattr(self, name)

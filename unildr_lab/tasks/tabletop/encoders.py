@@ -31,7 +31,6 @@ import math
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from .observe import STATE_DIM

@@ -214,7 +214,8 @@ def point_cloud(scene: Scene, n_points: int = 256, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(int(seed))
     M, N = scene.n_pads, scene.n_blocks
     marked = np.flatnonzero(scene.pad_marker >= 0)  # (M',) pads with a marker
-    weights = np.r_[np.ones(M), np.full(N, 2.0), 2.0, np.full(len(marked), 0.5)]  # pads, blocks, gripper, markers
+    weights = np.r_[np.ones(M), np.full(N, 2.0), 2.0, np.full(len(marked), 0.5)]  # pads, blocks, gripper,
+    # markers
     counts = np.floor(n_points * weights / (weights.sum() + 3.0)).astype(int)
     n_table = n_points - counts.sum()
     c_pad, c_block, n_grip, c_mark = counts[:M], counts[M:M + N], counts[M + N], counts[M + N + 1:]
@@ -226,7 +227,8 @@ def point_cloud(scene: Scene, n_points: int = 256, seed: int = 0) -> np.ndarray:
         table_rgb = np.where(inside.any(0)[:, None], PALETTE[scene.pad_colour][last], table_rgb)
     # pads and markers: flat squares at their pads' centres
     pad_xy = np.repeat(scene.pad_pos, c_pad, 0) + (rng.random((c_pad.sum(), 2)) - 0.5) * PAD_SIZE
-    mark_xy = np.repeat(scene.pad_pos[marked], c_mark, 0) + (rng.random((c_mark.sum(), 2)) - 0.5) * MARKER_SIZE
+    mark_xy = np.repeat(scene.pad_pos[marked], c_mark, 0) \
+        + (rng.random((c_mark.sum(), 2)) - 0.5) * MARKER_SIZE
     # blocks (world frame) and gripper parts (gripper frame), sampled together
     g_lo, g_hi, g_rgb = gripper_boxes(scene)
     per_part = np.bincount(rng.choice(len(g_lo), size=n_grip), minlength=len(g_lo))  # (G,)
