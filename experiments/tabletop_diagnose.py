@@ -38,7 +38,7 @@ from unildr_lab.chain import Example, Step
 from unildr_lab.runs import load_run
 from unildr_lab.sampler import _sample_block, decode, generate, generate_chain, start_prefix
 from unildr_lab.seeds import HELD_OUT_SEED
-from unildr_lab.tasks.tabletop.config import _DEMO_SEED_STRIDE, eval_scene_seed
+from unildr_lab.tasks.tabletop.config import demo_scene_seed, eval_scene_seed
 from unildr_lab.tasks.tabletop.expert import imagined_hops, run_expert
 from unildr_lab.tasks.tabletop.families import relay_path
 from unildr_lab.tasks.tabletop.scene import PAD_SIZE
@@ -63,7 +63,7 @@ def _first_frames(task, family: str, n: int, data_seed: int, train: bool = False
     env, demos, i = TabletopEnv(task.sim_config), [], 0
     limit = min(10 * n, task.cfg.demos(family)) if train else 10 * n
     while len(demos) < n and i < limit:
-        seed = task.cfg.demo_seed * _DEMO_SEED_STRIDE + i if train else eval_scene_seed(data_seed, i)
+        seed = demo_scene_seed(task.cfg.demo_seed, i) if train else eval_scene_seed(data_seed, i)
         d = run_expert(env, seed, family)
         i += 1
         if d.success:

@@ -122,7 +122,7 @@ def test_tabletop_diagnosis_on_training_scenes_uses_the_training_demos_scenes(ti
     diagnose = load_script("tabletop_diagnose")
     _, task, _ = load_run(tiny_tabletop_runs / "unildr")
     demos, _ = diagnose._first_frames(task, "relay", 2, 0, train=True)
-    assert demos and {d.seed for d in demos} <= set(range(task.cfg.demos_per_family))  # demo_seed 0
+    assert demos and {d.seed for d in demos} <= set(range(task.cfg.demos("relay")))  # demo_seed 0
     held_out, _ = diagnose._first_frames(task, "relay", 2, 0)
     assert not {d.seed for d in held_out} & {d.seed for d in task.demos}
     diagnose.main([str(tiny_tabletop_runs / "unildr"), "--n", "4", "--hops", "2", "--train-scenes"])

@@ -17,7 +17,7 @@ from .sim import ACTION_DIM
 
 TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training / held-out draws
 EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
-_DEMO_SEED_STRIDE = 1_000_003                       # make_demos: reset seed = seed * stride + i
+_DEMO_SEED_STRIDE = 1_000_003                       # demo_scene_seed: seed * stride + i
 OBSERVATIONS = ("reasoning", "decision")
 HOP_VIEWS = ("local", "table")
 CLOUD_ENCODERS = ("palette", "palette-colour", "palette-objects", "random")
@@ -29,13 +29,12 @@ class TabletopTaskConfig:
 
     families:          task families used for training and evaluation.
     demos_per_family:  expert demos per family, or one count per family (same order; the
-                       paper has 100 per RLBench task). The
-                       toy has 1000: with 100 relay scenes the latent policy learned each
-                       training scene's look-ups and none of the held-out ones (right in
-                       0.92-1.00 of training scenes' hop blocks, chance on held-out ones;
-                       ``experiments/tabletop_diagnose.py --hops 40 --train-scenes``); a
-                       look-up keyed by a computed value generalises only from many scenes,
-                       as pointer-chase's from its thousand grids (docs/tabletop.md).
+                       paper has 100 per RLBench task). The toy has 1000: with 100 relay
+                       scenes the latent policy learned each training scene's look-ups and
+                       not the look-up itself (``experiments/tabletop_diagnose.py --hops N
+                       --train-scenes`` against held-out scenes); a look-up keyed by a
+                       computed value generalises only from many distinct scenes, as
+                       pointer-chase's does from its thousand-odd grids (docs/tabletop.md).
     demo_seed:         ``make_demos`` seed of the training demos (reset seeds < 10^12).
     demo_noise:        perturbation of the training demos (DART; std as a fraction of the
                        step limit, :func:`.expert.run_expert`); demos that end unsuccessful are
@@ -181,7 +180,6 @@ class TabletopTaskConfig:
         if self.cloud_points < 16:
             raise ValueError(f"cloud_points must be >= 16, got {self.cloud_points}")
 
-
     def demos(self, family: str) -> int:
         """The number of expert demos of ``family`` (``demos_per_family``, or its entry)."""
         if isinstance(self.demos_per_family, tuple):
@@ -215,6 +213,11 @@ class Encoded:
 def cloud_seed(scene_seed: int, t: int) -> int:
     """Sampling seed of the point cloud of episode ``scene_seed`` at step ``t`` (deterministic)."""
     return int((scene_seed * 7919 + t) % 2**32)
+
+
+def demo_scene_seed(demo_seed: int, i: int) -> int:
+    """Reset seed of training demo ``i`` of ``make_demos(..., seed=demo_seed)``."""
+    return int(demo_seed) * _DEMO_SEED_STRIDE + int(i)
 
 
 def eval_scene_seed(data_seed: int, i: int) -> int:

@@ -158,12 +158,11 @@ class PaletteCloudEncoder:
         from .observe import GRIPPER_RGB, TABLE_RGB
         from .scene import PALETTE
 
-        self.refs = torch.tensor(np.concatenate([PALETTE, TABLE_RGB[None], GRIPPER_RGB[None]]))  # (C, 3)
+        self.refs = np.concatenate([PALETTE, TABLE_RGB[None], GRIPPER_RGB[None]]).astype(np.float32)  # (C, 3)
         C, L = len(self.refs), self.LEVELS
-        colour = torch.eye(C).repeat_interleave(L, dim=0)                                 # (LC, C)
-        level = torch.eye(L)[:, 1:].repeat(C, 1)                                          # (LC, L-1)
-        self.identity = torch.cat((colour, level), dim=1)                                 # (LC, C+L-1)
-        self._refs_np, self._identity_np = self.refs.numpy(), self.identity.numpy()
+        colour = np.repeat(np.eye(C, dtype=np.float32), L, axis=0)                        # (LC, C)
+        level = np.tile(np.eye(L, dtype=np.float32)[:, 1:], (C, 1))                       # (LC, L-1)
+        self.identity = np.concatenate((colour, level), axis=1)                           # (LC, C+L-1)
         self.per_colour, self.objects = per_colour or objects, objects
         self.n_objects = len(PALETTE)
         if objects:
@@ -184,8 +183,7 @@ class PaletteCloudEncoder:
         n_groups = L * C
         pts = np.asarray(cloud, dtype=np.float32)                                        # (N, 6)
         xyz = pts[:, :3]
-        refs = self._refs_np
-        colour = ((pts[:, None, 3:] - refs[None]) ** 2).sum(-1).argmin(1)               # (N,)
+        colour = ((pts[:, None, 3:] - self.refs[None]) ** 2).sum(-1).argmin(1)               # (N,)
         marker = np.abs(xyz[:, 2] - np.float32(MARKER_Z)) <= self.MARKER_TOL             # (N,)
         level = np.where(xyz[:, 2] < self.FLAT_Z, 0, np.where(marker, 1, 2))             # (N,) 0/1/2
         group = L * colour + level                                                       # (N,)
@@ -208,7 +206,7 @@ class PaletteCloudEncoder:
         feats = np.concatenate((present[:, None], count[:, None] / 32, mean, zmin, zmax, std, rel), 1)
         feats = (feats * present[:, None]).astype(np.float32)                            # (LC, 12)
         if not self.per_colour:
-            return torch.from_numpy(np.concatenate((feats, self._identity_np), 1))        # (LC, 12+C+L-1)
+            return torch.from_numpy(np.concatenate((feats, self.identity), 1))             # (LC, 12+C+L-1)
         if self.objects:     # the palette colours only: [present, x, y] per level, the raised z and rel
             P = self.n_objects
             f = feats.reshape(C, L, 12)[:P]                                              # (P, L, 12)
@@ -231,7 +229,7 @@ class PaletteCloudEncoder:
                 (xy, f[:, 2, 4:5], f[:, 2, 9:12], np.eye(P, dtype=np.float32), marker_on.astype(np.float32),
                  occupied.astype(np.float32)[:, None]), 1))                              # (P, 3L+4+2P+1)
         # colour c's three groups side by side, one identity
-        return torch.from_numpy(np.concatenate((feats.reshape(C, L * 12), self._identity_np[0::L, :C]), 1))
+        return torch.from_numpy(np.concatenate((feats.reshape(C, L * 12), self.identity[0::L, :C]), 1))
 
 
 class Standardiser:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .config import demo_scene_seed
 from .families import relay_path
 from .scene import FAMILIES, HALF, Scene, wrap_angle
 from .sim import ACTION_DIM, TabletopConfig, TabletopEnv, instruction, success
@@ -210,7 +211,8 @@ def make_demos(
     family: str, n: int = 100, seed: int = 0, config: TabletopConfig | None = None,
     noise: float = 0.0,
 ) -> list[Demo]:
-    """``n`` expert demos of ``family``; demo ``i`` uses reset seed ``seed * 1_000_003 + i``
+    """``n`` expert demos of ``family``; demo ``i`` uses reset seed
+    :func:`.config.demo_scene_seed` ``(seed, i) = seed * 1_000_003 + i``
     (``noise``: perturbed demos, see :func:`run_expert`).
 
     Deterministic given the arguments; distinct ``seed`` values give disjoint scene seeds
@@ -223,7 +225,7 @@ def make_demos(
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
     env = TabletopEnv(config)
-    return [run_expert(env, seed * 1_000_003 + i, family, noise) for i in range(n)]
+    return [run_expert(env, demo_scene_seed(seed, i), family, noise) for i in range(n)]
 
 def pose_actions(poses: np.ndarray, states: np.ndarray, config: TabletopConfig) -> np.ndarray:
     """Target poses (B, 7) and robot states (B, 8) -> the simulator's delta actions (B, 7) float64:

@@ -214,8 +214,7 @@ def point_cloud(scene: Scene, n_points: int = 256, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(int(seed))
     M, N = scene.n_pads, scene.n_blocks
     marked = np.flatnonzero(scene.pad_marker >= 0)  # (M',) pads with a marker
-    weights = np.r_[np.ones(M), np.full(N, 2.0), 2.0, np.full(len(marked), 0.5)]  # pads, blocks, gripper,
-    # markers
+    weights = np.r_[np.ones(M), np.full(N, 2.0), 2.0, np.full(len(marked), 0.5)]  # pads, blocks, grip, marks
     counts = np.floor(n_points * weights / (weights.sum() + 3.0)).astype(int)
     n_table = n_points - counts.sum()
     c_pad, c_block, n_grip, c_mark = counts[:M], counts[M:M + N], counts[M + N], counts[M + N + 1:]
