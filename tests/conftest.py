@@ -1,11 +1,17 @@
 """Shared fixtures: tests run on tiny configurations and data the kit generates itself."""
 
+import atexit
 import os
+import shutil
+import tempfile
 
 import pytest
 import torch
 
 os.environ.setdefault("UNILDR_FAST", "1")
+# the tabletop frame cache (tasks/tabletop/training_data.py) of this test session only
+os.environ["UNILDR_CACHE"] = tempfile.mkdtemp(prefix="unildr-test-cache-")
+atexit.register(shutil.rmtree, os.environ["UNILDR_CACHE"], ignore_errors=True)
 
 
 @pytest.fixture(scope="session", autouse=True)

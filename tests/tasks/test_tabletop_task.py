@@ -604,7 +604,7 @@ def test_tasks_with_the_same_data_share_demos_and_encoded_frames(task):
     direct = task.for_config(model_config(task, "direct"))
     assert direct.demos is task.demos
     task.batch(0, 4, seed=0)
-    assert direct._encoded is task._encoded and len(task._encoded) > 0
+    assert direct.data is task.data and len(task.data.memo) > 0
     ex = direct.batch(0, 4, seed=0)[0]
     d, t = next((i, ex.meta["tau"]) for i, dm in enumerate(task.demos)
                 if dm.seed == ex.meta["seed"] and dm.family == ex.meta["family"])  # seeds repeat per family

@@ -7,6 +7,7 @@
 - :mod:`.observe`  :func:`render`, :func:`point_cloud`, :func:`robot_state`;
 - :mod:`.encoders` the frozen image / point-cloud / state encoders;
 - :mod:`.config`   :class:`TabletopTaskConfig`, :class:`Observation`, :class:`Encoded`;
+- :mod:`.training_data` the demos and their encoded frames, and the frame cache on disk;
 - :mod:`.task`     :class:`Tabletop`: the kit's task object (examples, presets, evaluation);
 - :mod:`.rollout`  :class:`Policy`, :func:`rollout`, :func:`control_rate`.
 """

@@ -69,12 +69,10 @@ from .families import WORDS, roles
 from .observe import STATE_DIM, local_cloud, point_cloud, render, robot_state
 from .scene import Scene
 from .sim import ACTION_DIM, TabletopConfig, TabletopEnv
+from .training_data import TrainingData
 
 STATS_DEMO_SEED, STATS_DEMOS = 424_242, 3          # the fixed sample the standardisers are fitted on
 _STANDARDISERS: dict[tuple, dict[str, Standardiser]] = {}   # fitted once per encoder config
-_TRAINING_DATA: dict[tuple, tuple] = {}     # (demos, pairs, encoded frames) per data config, see demos
-_TRAINING_DATA_KEEP = 2                     # configs kept per process (oldest dropped first)
-
 
 
 def _features(e: Encoded, modality: str) -> Tensor:
@@ -106,11 +104,9 @@ class Tabletop:
         self.sim_config = TabletopConfig()
         self._scale = torch.tensor(c.action_scale)                        # (7,)
         self._offset = torch.tensor(c.action_offset)                      # (7,)
-        self._demos: list[Demo] | None = None
-        self._pairs: np.ndarray | None = None                             # (P, 2) demo, tau0
-        self._by_family: list[np.ndarray] | None = None                   # rows of _pairs per family
-        self._encoded: dict[tuple[int, int], Encoded] = {}
+        self._data: TrainingData | None = None                            # made lazily: demos
         self._instr: dict[str, Tensor] = {}
+        self._flags: dict[str, Tensor] = {}
         self.standardisers: dict[str, Standardiser] | None = None
         key = (c.families, c.image_size, c.patch, c.image_width, c.cloud_points, c.cloud_grid,
                c.cloud_encoder, c.cloud_width, c.encoder_seed)
@@ -161,11 +157,13 @@ class Tabletop:
         to learn is the control and, for ``relay``, the marker look-ups themselves."""
         if not self.grounded:
             return cloud
-        flags = torch.zeros(cloud.shape[0], 3)                                         # (P, 3)
-        for j, c in enumerate(roles(instruction)):
-            if c >= 0:
-                flags[c, j] = 1.0
-        return torch.cat((cloud, flags), dim=1)
+        if instruction not in self._flags:
+            flags = torch.zeros(cloud.shape[0], 3)                                     # (P, 3)
+            for j, c in enumerate(roles(instruction)):
+                if c >= 0:
+                    flags[c, j] = 1.0
+            self._flags[instruction] = flags
+        return torch.cat((cloud, self._flags[instruction]), dim=1)
 
     def max_steps(self, family: str) -> int:
         return self.cfg.max_steps[self.cfg.families.index(family)]
@@ -233,43 +231,27 @@ class Tabletop:
 
     # --- demos and examples --------------------------------------------------------------
     @property
+    def data(self) -> TrainingData:
+        """The training demos and their encoded frames (made once, lazily; deterministic given
+        the config), shared by every task of this process with the same data and encoder
+        fields, and kept on disk between processes (:mod:`.training_data`)."""
+        if self._data is None:
+            self._data = TrainingData.of(self, self._data_key)
+        return self._data
+
+    @property
     def demos(self) -> list[Demo]:
-        """The training demos (made once, lazily; deterministic given the config).
-
-        The demos and their encoded frames are shared by every task of this process with the
-        same data and encoder fields (``_TRAINING_DATA``): ``for_config``'s copy, and the runs
-        one ``reproduce`` worker trains one after another, render and encode each frame once
-        (rendering and encoding every demo frame is a good part of a short run's time)."""
-        if self._demos is None:
-            if self._data_key not in _TRAINING_DATA:
-                c = self.cfg
-                demos = [d for f in c.families
-                         for d in make_demos(f, c.demos(f), c.demo_seed, self.sim_config,
-                                             c.demo_noise) if d.success]
-                pairs = np.array([(i, t) for i, d in enumerate(demos) for t in range(d.T)],
-                                 dtype=np.int64)
-                while len(_TRAINING_DATA) >= _TRAINING_DATA_KEEP:
-                    _TRAINING_DATA.pop(next(iter(_TRAINING_DATA)))
-                _TRAINING_DATA[self._data_key] = (demos, pairs, {})
-            self._demos, self._pairs, self._encoded = _TRAINING_DATA[self._data_key]
-        return self._demos
-
-    def _demo_memo(self, d: int, what, make):
-        """``make(demo)`` for training demo ``d``, computed once per process (the shared memo)."""
-        demos = self.demos          # binds the shared frame memo
-        key = (d, what)
-        if key not in self._encoded:
-            self._encoded[key] = make(demos[d])
-        return self._encoded[key]
+        """The training demos (:attr:`data`)."""
+        return self.data.demos
 
     def _demo_targets(self, d: int) -> np.ndarray:
-        return self._demo_memo(d, "targets", pose_targets)
+        return self.data.targets(d)
 
     def _demo_hops(self, d: int) -> list[Encoded]:
-        return self._demo_memo(d, "hops", self.hop_frames)
+        return self.data.hops(self, d)
 
     def _demo_encoded(self, d: int, t: int) -> Encoded:
-        return self._demo_memo(d, t, lambda demo: self.encode(self.observe(demo.scenes[t], demo.seed)))
+        return self.data.encoded(self, d, t)
 
     def hop_frames(self, demo: Demo) -> list[Encoded]:
         """The encoded imagined keyframes of a ``relay`` demo, one per hop (imagined from its
@@ -329,14 +311,12 @@ class Tabletop:
         """Training batch number ``step``: a family per example by ``cfg.family_weights``,
         then a (demo, tau0) pair uniform over that family's demo steps, a ratio from
         ``cfg.ratios`` and delta in [0, r); a pure function of (seed, step)."""
-        demos = self.demos
+        data = self.data
+        demos = data.demos
         rng = np.random.default_rng((TRAIN_STREAM, seed, step))
-        if self._by_family is None:
-            fam = np.array([self.cfg.families.index(demos[d].family) for d in self._pairs[:, 0]])
-            self._by_family = [np.flatnonzero(fam == f) for f in range(len(self.cfg.families))]
-        w = np.array(self.cfg.family_weights) * np.array([len(r) > 0 for r in self._by_family])
+        w = np.array(self.cfg.family_weights) * np.array([len(r) > 0 for r in data.by_family])
         fams = rng.choice(len(w), size=batch_size, p=w / w.sum())                       # (B,)
-        rows = self._pairs[[r[rng.integers(len(r))] for r in (self._by_family[f] for f in fams)]]
+        rows = data.pairs[[r[rng.integers(len(r))] for r in (data.by_family[f] for f in fams)]]
         out = []
         for d, tau0 in rows.tolist():
             r = int(rng.choice(self.cfg.ratios))

@@ -1,0 +1,106 @@
+"""The tabletop frame cache: a run reads the frames a previous process encoded, bit for bit, and
+never reads an entry of other data or older code."""
+
+import warnings
+
+import pytest
+import torch
+
+from unildr_lab.tasks.tabletop import Tabletop
+from unildr_lab.tasks.tabletop import training_data as td
+
+TINY = dict(demos_per_family=3, max_steps=(6, 6, 6))
+
+
+def _fresh(**kw) -> Tabletop:
+    """A task as a new process would make it (nothing shared in memory), its data made."""
+    td._SHARED.clear()
+    task = Tabletop(**{**TINY, **kw})
+    assert task.data.demos
+    return task
+
+
+def _batches(task) -> list:
+    return [ex for step in range(3) for ex in task.batch(step, 8, seed=1)]
+
+
+def _same(a, b) -> bool:
+    def tensors(ex):
+        return ([p.data for p in ex.inputs] + [s.features for s in ex.steps]
+                + [ex.output.data] + [p.data for p in ex.output_context])
+    return all(x.meta == y.meta
+               and all(torch.equal(s, t) for s, t in zip(tensors(x), tensors(y), strict=True))
+               for x, y in zip(a, b, strict=True))
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv(td.CACHE_ENV, str(tmp_path))
+    yield tmp_path / "tabletop"
+    td._SHARED.clear()
+
+
+def test_the_second_process_reads_the_first_ones_frames_bit_for_bit(cache, monkeypatch):
+    monkeypatch.setenv(td.CACHE_ENV, "off")
+    lazy = _fresh()
+    assert lazy.data.source == "encoded" and td.cache_dir() is None
+    reference = _batches(lazy)
+    monkeypatch.setenv(td.CACHE_ENV, str(cache.parent))
+    first = _fresh()
+    assert first.data.source == "built" and len(list(cache.glob("*.safetensors"))) == 1
+    second = _fresh()
+    assert second.data.source == "cache"
+    assert _same(_batches(first), reference) and _same(_batches(second), reference)
+    # every frame of every demo is in the entry, including each demo's final scene
+    assert all((d, len(demo.scenes) - 1) in second.data.memo for d, demo in enumerate(second.demos))
+
+
+def test_other_data_or_other_code_names_another_entry(cache, monkeypatch):
+    a = _fresh()
+    name = a.data.entry_name(a)
+    assert _fresh(demo_seed=1).data.entry_name(a) != name                  # other demos
+    assert _fresh(cloud_points=128).data.entry_name(a) != name             # other frames
+    assert _fresh(observation="decision").data.entry_name(a) == name       # same frames
+    monkeypatch.setattr(td, "_source_digest", lambda: "edited")
+    assert a.data.entry_name(a) != name                                    # edited source
+
+
+def test_an_unusable_entry_is_reported_and_rebuilt(cache):
+    reference = _batches(_fresh())
+    (entry,) = cache.glob("*.safetensors")
+    entry.write_bytes(entry.read_bytes()[:100])                             # torn / truncated
+    with pytest.warns(UserWarning, match="unusable"):
+        again = _fresh()
+    assert again.data.source == "built" and _same(_batches(again), reference)
+    assert _fresh().data.source == "cache"
+
+
+def test_an_entry_of_other_demos_is_never_read(cache):
+    a = _fresh()
+    other = _fresh(demo_seed=5)
+    (cache / f"{other.data.entry_name(other)}.safetensors").unlink()
+    # the other config's name now holds this config's frames: their demos do not match
+    mine, theirs = (cache / f"{t.data.entry_name(t)}.safetensors" for t in (a, other))
+    mine.rename(theirs)
+    with pytest.warns(UserWarning, match="not this config's"):
+        again = _fresh(demo_seed=5)
+    assert again.data.source == "built"
+
+
+def test_an_unwritable_cache_warns_and_trains_on(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv(td.CACHE_ENV, str(blocker))
+    with pytest.warns(UserWarning, match="could not write"):
+        task = _fresh()
+    assert task.data.source == "encoded" and len(_batches(task)) == 24
+    td._SHARED.clear()
+
+
+def test_no_cache_writes_nothing(tmp_path, monkeypatch):
+    monkeypatch.setenv(td.CACHE_ENV, "off")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _batches(_fresh())
+    assert not any(tmp_path.iterdir())
+    td._SHARED.clear()

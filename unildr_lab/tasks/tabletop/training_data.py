@@ -1,0 +1,186 @@
+"""The training data of a tabletop task: its expert demos and every demo frame through the frozen
+encoders, made once per process and kept on disk between processes.
+
+Rendering and encoding the demo frames is most of a run's data time, and it is the same for
+every variant and training seed of one data configuration (the demos depend on the task config,
+not on the model). So :class:`TrainingData` encodes every frame of every demo once and stores
+the result in the frame cache: one safetensors file per data configuration under
+``$UNILDR_CACHE/tabletop`` (default ``~/.cache/unildr_lab``; ``UNILDR_CACHE=off`` keeps nothing
+on disk and encodes each frame when a batch first needs it). The next run of any variant or seed
+with that data, and the second ``reproduce`` worker, read it instead of encoding again.
+
+An entry is named by a hash of everything its contents depend on: the data fields of the task
+config, the simulator config, the numpy and torch versions, and the source of this package's
+modules (the standardisers' fitting sample is a constant of :mod:`.task`). A change to any of
+them names a new entry, so an entry from older code or other data is never read. Its header
+lists each demo's reset seed and length, checked against the demos on load; an entry that does
+not match, or cannot be read, is reported and rebuilt. Entries are written atomically (a
+temporary file, then a rename): two processes building the same entry both write a whole file,
+and either one is correct.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file
+
+from ...checkpoint import save_tensors
+from .config import Encoded
+from .expert import Demo, make_demos, pose_targets
+
+CACHE_ENV = "UNILDR_CACHE"          # the cache directory; "off" (or "") turns the cache off
+CACHE_FORMAT = 1                    # bump when the layout of an entry changes
+_SHARED: dict[tuple, TrainingData] = {}      # per data config, see TrainingData.of
+_SHARED_KEEP = 2                             # configs kept per process (oldest dropped first)
+
+
+def cache_dir() -> Path | None:
+    """The frame cache's directory, or None when ``UNILDR_CACHE`` is ``off`` or empty."""
+    value = os.environ.get(CACHE_ENV)
+    if value is None:
+        return Path.home() / ".cache" / "unildr_lab"
+    if value.strip().lower() in ("", "off", "0", "none"):
+        return None
+    return Path(value).expanduser()
+
+
+def _source_digest() -> str:
+    """sha256 of this package's module sources (what makes the demos and their frames)."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
+class TrainingData:
+    """The demos of one data configuration, their ``(demo, tau0)`` pairs and a memo of their
+    encoded frames, imagined hop frames and pose targets.
+
+    ``TrainingData.of(task)`` shares one instance among the tasks of a process with the same
+    data (:meth:`.task.Tabletop.for_config`'s copy, the runs one ``reproduce`` worker trains one
+    after another), so no frame is encoded twice.
+    """
+
+    def __init__(self, task, key: tuple):
+        c = task.cfg
+        self.key = key
+        self.demos: list[Demo] = [d for f in c.families
+                                  for d in make_demos(f, c.demos(f), c.demo_seed, task.sim_config,
+                                                      c.demo_noise) if d.success]
+        self.pairs = np.array([(i, t) for i, d in enumerate(self.demos) for t in range(d.T)],
+                              dtype=np.int64)                                        # (P, 2)
+        fam = np.array([c.families.index(self.demos[d].family) for d in self.pairs[:, 0]])
+        self.by_family = [np.flatnonzero(fam == f) for f in range(len(c.families))]  # rows per family
+        self.memo: dict[tuple, object] = {}
+        self.source = "encoded"          # "encoded" (lazily, this process), "built" or "cache"
+        folder = cache_dir()
+        if folder is not None:
+            self._fill(task, folder / "tabletop" / f"{self.entry_name(task)}.safetensors")
+
+    @classmethod
+    def of(cls, task, key: tuple) -> TrainingData:
+        if key not in _SHARED:
+            while len(_SHARED) >= _SHARED_KEEP:
+                _SHARED.pop(next(iter(_SHARED)))
+            _SHARED[key] = cls(task, key)
+        return _SHARED[key]
+
+    # --- the memo ------------------------------------------------------------------------
+    def get(self, d: int, what, make):
+        """``make(demo)`` for demo ``d`` and memo key ``what`` (a step t, "hops" or "targets")."""
+        key = (d, what)
+        if key not in self.memo:
+            self.memo[key] = make(self.demos[d])
+        return self.memo[key]
+
+    def encoded(self, task, d: int, t: int) -> Encoded:
+        return self.get(d, t, lambda demo: task.encode(task.observe(demo.scenes[t], demo.seed)))
+
+    def hops(self, task, d: int) -> list[Encoded]:
+        return self.get(d, "hops", task.hop_frames)
+
+    def targets(self, d: int) -> np.ndarray:
+        return self.get(d, "targets", pose_targets)
+
+    # --- the frame cache -----------------------------------------------------------------
+    def entry_name(self, task) -> str:
+        """The cache entry of this data: a hash of everything the frames depend on."""
+        facts = {"format": CACHE_FORMAT, "data": repr(self.key), "sim": asdict(task.sim_config),
+                 "numpy": np.__version__,
+                 "torch": torch.__version__, "python": sys.version_info[:2],
+                 "source": _source_digest()}
+        return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+
+    def _manifest(self) -> list[list[int]]:
+        return [[d.seed, d.T, len(d.scenes)] for d in self.demos]
+
+    def _fill(self, task, path: Path) -> None:
+        if path.exists():
+            try:
+                self._load(path)
+                self.source = "cache"
+                return
+            except (SafetensorError, OSError, ValueError, KeyError) as err:
+                warnings.warn(f"frame cache entry {path} is unusable ({err}); rebuilding it",
+                              stacklevel=3)
+                self.memo.clear()
+        self._build_all(task)
+        try:
+            self._save(path)
+            self.source = "built"
+        except OSError as err:          # a read-only or full disk: train on, without a cache
+            warnings.warn(f"could not write the frame cache entry {path} ({err})", stacklevel=3)
+
+    def _build_all(self, task) -> None:
+        for d, demo in enumerate(self.demos):
+            for t in range(len(demo.scenes)):
+                self.encoded(task, d, t)
+            self.hops(task, d)
+            self.targets(d)
+
+    def _save(self, path: Path) -> None:
+        frames = [self.memo[(d, t)] for d, demo in enumerate(self.demos) for t in range(len(demo.scenes))]
+        hops = [e for d in range(len(self.demos)) for e in self.memo[(d, "hops")]]
+        out = {m: torch.stack([getattr(e, m) for e in frames]) for m in ("image", "cloud", "state")}
+        if hops:
+            out.update({f"hop_{m}": torch.stack([getattr(e, m) for e in hops])
+                        for m in ("image", "cloud", "state")})
+        out["targets"] = torch.from_numpy(np.concatenate([self.memo[(d, "targets")]
+                                                          for d in range(len(self.demos))]))
+        n_hops = [len(self.memo[(d, "hops")]) for d in range(len(self.demos))]
+        meta = {"manifest": json.dumps(self._manifest()), "hops": json.dumps(n_hops),
+                "key": repr(self.key)}
+        save_tensors(path, out, metadata=meta)
+
+    def _load(self, path: Path) -> None:
+        with safe_open(str(path), "pt") as f:
+            meta = f.metadata() or {}
+        if json.loads(meta.get("manifest", "null")) != self._manifest():
+            raise ValueError("its demos (reset seeds, lengths) are not this config's")
+        n_hops = json.loads(meta["hops"])
+        t = load_file(str(path))
+        frame, hop, step = 0, 0, 0
+        for d, demo in enumerate(self.demos):
+            for s in range(len(demo.scenes)):
+                self.memo[(d, s)] = Encoded(t["image"][frame], t["cloud"][frame], t["state"][frame])
+                frame += 1
+            self.memo[(d, "hops")] = [Encoded(t["hop_image"][j], t["hop_cloud"][j], t["hop_state"][j])
+                                      for j in range(hop, hop + n_hops[d])]
+            hop += n_hops[d]
+            self.memo[(d, "targets")] = t["targets"][step: step + demo.T].numpy()
+            step += demo.T
+        if frame != len(t["image"]) or step != len(t["targets"]):
+            raise ValueError("its frame count is not this config's")
+
+
+__all__ = ["CACHE_ENV", "TrainingData", "cache_dir"]
