@@ -164,23 +164,10 @@ class Scene:
         return self.held >= 0
 
     def copy(self) -> Scene:
-        """An independent copy (arrays are copied)."""
-        return Scene(
-            block_pos=self.block_pos.copy(),
-            block_colour=self.block_colour.copy(),
-            pad_pos=self.pad_pos.copy(),
-            pad_colour=self.pad_colour.copy(),
-            gripper_pos=self.gripper_pos.copy(),
-            gripper_yaw=self.gripper_yaw,
-            gripper_open=self.gripper_open,
-            held=self.held,
-            held_offset=self.held_offset.copy(),
-            grasped=self.grasped.copy(),
-            pad_marker=self.pad_marker.copy(),
-            family=self.family,
-            subject=self.subject,
-            target=self.target,
-            start=self.start,
-            hops=self.hops,
-            t=self.t,
-        )
+        """An independent copy (arrays are copied). Not validated again: the fields were checked
+        when this scene was made, and a copy has exactly their values (the simulator copies
+        the scene at every step, and checking every copy was a good part of making demos)."""
+        new = object.__new__(Scene)
+        new.__dict__.update({k: v.copy() if isinstance(v, np.ndarray) else v
+                             for k, v in self.__dict__.items()})
+        return new
