@@ -357,8 +357,9 @@ class Tabletop:
                     diffusion_samples=4, diffusion_warmup=1 / 3)
 
     def train_preset(self) -> dict:
-        """TrainConfig fields of this toy, shared by every variant."""
-        return dict(steps=3000, batch_size=32, lr=3e-3)
+        """TrainConfig fields of this toy, shared by every variant. 4500 steps: a seed that
+        leaves the relay look-up's plateau late is still on it at 3000 (docs/tabletop.md)."""
+        return dict(steps=4500, batch_size=32, lr=3e-3)
 
     # --- evaluation ----------------------------------------------------------------------
     def eval_episodes(self, n: int, data_seed: int) -> tuple[list[int], list[str]]:
