@@ -47,12 +47,21 @@ def test_the_second_process_reads_the_first_ones_frames_bit_for_bit(cache, monke
     reference = _batches(lazy)
     monkeypatch.setenv(td.CACHE_ENV, str(cache.parent))
     first = _fresh()
+    assert first.data.source == "encoded" and not cache.exists()           # nothing read yet
+    assert _same(_batches(first), reference)       # past FILL_SHARE of the frames: fills the cache
     assert first.data.source == "built" and len(list(cache.glob("*.safetensors"))) == 1
     second = _fresh()
-    assert second.data.source == "cache"
-    assert _same(_batches(first), reference) and _same(_batches(second), reference)
+    assert second.data.source == "cache" and _same(_batches(second), reference)
     # every frame of every demo is in the entry, including each demo's final scene
     assert all((d, len(demo.scenes) - 1) in second.data.memo for d, demo in enumerate(second.demos))
+
+
+def test_a_short_run_encodes_only_its_own_frames_and_writes_nothing(cache, monkeypatch):
+    monkeypatch.setattr(td, "FILL_SHARE", 0.9)
+    task = _fresh()
+    task.batch(0, 2, seed=1)
+    assert task.data.source == "encoded" and not cache.exists()
+    assert 0 < len([k for k in task.data.memo if isinstance(k[1], int)]) < task.data.n_frames
 
 
 def test_other_data_or_other_code_names_another_entry(cache, monkeypatch):
@@ -71,29 +80,32 @@ def test_an_unusable_entry_is_reported_and_rebuilt(cache):
     entry.write_bytes(entry.read_bytes()[:100])                             # torn / truncated
     with pytest.warns(UserWarning, match="unusable"):
         again = _fresh()
-    assert again.data.source == "built" and _same(_batches(again), reference)
+    assert _same(_batches(again), reference) and again.data.source == "built"
     assert _fresh().data.source == "cache"
 
 
 def test_an_entry_of_other_demos_is_never_read(cache):
     a = _fresh()
+    _batches(a)
     other = _fresh(demo_seed=5)
+    _batches(other)
     (cache / f"{other.data.entry_name(other)}.safetensors").unlink()
     # the other config's name now holds this config's frames: their demos do not match
     mine, theirs = (cache / f"{t.data.entry_name(t)}.safetensors" for t in (a, other))
     mine.rename(theirs)
     with pytest.warns(UserWarning, match="not this config's"):
         again = _fresh(demo_seed=5)
-    assert again.data.source == "built"
+    assert again.data.source == "encoded" and not again.data.memo                  # nothing read
 
 
 def test_an_unwritable_cache_warns_and_trains_on(tmp_path, monkeypatch):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     monkeypatch.setenv(td.CACHE_ENV, str(blocker))
+    task = _fresh()
     with pytest.warns(UserWarning, match="could not write"):
-        task = _fresh()
-    assert task.data.source == "encoded" and len(_batches(task)) == 24
+        assert len(_batches(task)) == 24
+    assert task.data.source == "encoded" and len(task.data.memo) > task.data.n_frames   # all encoded
     td._SHARED.clear()
 
 

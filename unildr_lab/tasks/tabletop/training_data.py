@@ -3,11 +3,15 @@ encoders, made once per process and kept on disk between processes.
 
 Rendering and encoding the demo frames is most of a run's data time, and it is the same for
 every variant and training seed of one data configuration (the demos depend on the task config,
-not on the model). So :class:`TrainingData` encodes every frame of every demo once and stores
-the result in the frame cache: one safetensors file per data configuration under
-``$UNILDR_CACHE/tabletop`` (default ``~/.cache/unildr_lab``; ``UNILDR_CACHE=off`` keeps nothing
-on disk and encodes each frame when a batch first needs it). The next run of any variant or seed
-with that data, and the second ``reproduce`` worker, read it instead of encoding again.
+not on the model). So :class:`TrainingData` keeps them in the frame cache: one safetensors file
+per data configuration under ``$UNILDR_CACHE/tabletop`` (default ``~/.cache/unildr_lab``;
+``UNILDR_CACHE=off`` keeps nothing on disk). The next run of any variant or seed with that data,
+and the second ``reproduce`` worker, read it instead of encoding again.
+
+Without an entry, frames are encoded when a batch first needs them; once a run has encoded
+``FILL_SHARE`` of them it will need nearly all (a full run touches every frame several times
+over), so it encodes the rest at once and writes the entry. A short run (a notebook's smoke
+run, a test) encodes only its own few frames and writes nothing.
 
 An entry is named by a hash of everything its contents depend on: the data fields of the task
 config, the simulator config, the numpy and torch versions, and the source of this package's
@@ -40,6 +44,7 @@ from .expert import Demo, make_demos, pose_targets
 
 CACHE_ENV = "UNILDR_CACHE"          # the cache directory; "off" (or "") turns the cache off
 CACHE_FORMAT = 1                    # bump when the layout of an entry changes
+FILL_SHARE = 1 / 8                  # encoded share of the frames at which a run fills the cache
 _SHARED: dict[tuple, TrainingData] = {}      # per data config, see TrainingData.of
 _SHARED_KEEP = 2                             # configs kept per process (oldest dropped first)
 
@@ -82,10 +87,13 @@ class TrainingData:
         fam = np.array([c.families.index(self.demos[d].family) for d in self.pairs[:, 0]])
         self.by_family = [np.flatnonzero(fam == f) for f in range(len(c.families))]  # rows per family
         self.memo: dict[tuple, object] = {}
-        self.source = "encoded"          # "encoded" (lazily, this process), "built" or "cache"
+        self.n_frames = sum(len(d.scenes) for d in self.demos)
+        self._encoded_here = 0
+        self.source = "encoded"          # "encoded" (here, as needed), "built" (and written) or "cache"
         folder = cache_dir()
-        if folder is not None:
-            self._fill(task, folder / "tabletop" / f"{self.entry_name(task)}.safetensors")
+        self._path = None if folder is None else folder / "tabletop" / f"{self.entry_name(task)}.safetensors"
+        if self._path is not None and self._path.exists():
+            self._read(self._path)
 
     @classmethod
     def of(cls, task, key: tuple) -> TrainingData:
@@ -104,6 +112,10 @@ class TrainingData:
         return self.memo[key]
 
     def encoded(self, task, d: int, t: int) -> Encoded:
+        if (d, t) not in self.memo:
+            self._encoded_here += 1
+            if self._path is not None and self._encoded_here >= FILL_SHARE * self.n_frames:
+                self.fill(task)
         return self.get(d, t, lambda demo: task.encode(task.observe(demo.scenes[t], demo.seed)))
 
     def hops(self, task, d: int) -> list[Encoded]:
@@ -116,37 +128,38 @@ class TrainingData:
     def entry_name(self, task) -> str:
         """The cache entry of this data: a hash of everything the frames depend on."""
         facts = {"format": CACHE_FORMAT, "data": repr(self.key), "sim": asdict(task.sim_config),
-                 "numpy": np.__version__,
-                 "torch": torch.__version__, "python": sys.version_info[:2],
-                 "source": _source_digest()}
+                 "numpy": np.__version__, "torch": torch.__version__,
+                 "python": sys.version_info[:2], "source": _source_digest()}
         return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()[:24]
 
     def _manifest(self) -> list[list[int]]:
         return [[d.seed, d.T, len(d.scenes)] for d in self.demos]
 
-    def _fill(self, task, path: Path) -> None:
-        if path.exists():
-            try:
-                self._load(path)
-                self.source = "cache"
-                return
-            except (SafetensorError, OSError, ValueError, KeyError) as err:
-                warnings.warn(f"frame cache entry {path} is unusable ({err}); rebuilding it",
-                              stacklevel=3)
-                self.memo.clear()
-        self._build_all(task)
+    def fill(self, task) -> None:
+        """Encode every frame not yet in the memo and write the cache entry (once)."""
+        path, self._path = self._path, None         # no second fill, whatever happens
+        for d, demo in enumerate(self.demos):
+            for t in range(len(demo.scenes)):
+                self.get(d, t, lambda demo, t=t: task.encode(task.observe(demo.scenes[t], demo.seed)))
+            self.hops(task, d)
+            self.targets(d)
+        if path is None:
+            return
         try:
             self._save(path)
             self.source = "built"
         except OSError as err:          # a read-only or full disk: train on, without a cache
             warnings.warn(f"could not write the frame cache entry {path} ({err})", stacklevel=3)
 
-    def _build_all(self, task) -> None:
-        for d, demo in enumerate(self.demos):
-            for t in range(len(demo.scenes)):
-                self.encoded(task, d, t)
-            self.hops(task, d)
-            self.targets(d)
+    def _read(self, path: Path) -> None:
+        try:
+            self._load(path)
+            self.source = "cache"
+            self._path = None
+        except (SafetensorError, OSError, ValueError, KeyError) as err:
+            warnings.warn(f"frame cache entry {path} is unusable ({err}); it will be rebuilt",
+                          stacklevel=4)
+            self.memo.clear()
 
     def _save(self, path: Path) -> None:
         frames = [self.memo[(d, t)] for d, demo in enumerate(self.demos) for t in range(len(demo.scenes))]
