@@ -127,3 +127,13 @@ def test_tabletop_diagnosis_on_training_scenes_uses_the_training_demos_scenes(ti
     assert not {d.seed for d in held_out} & {d.seed for d in task.demos}
     diagnose.main([str(tiny_tabletop_runs / "unildr"), "--n", "4", "--hops", "2", "--train-scenes"])
     assert "free / teacher-forced, training scenes:" in capsys.readouterr().out
+
+
+def test_tabletop_failures_sorts_every_rollout(tiny_tabletop_runs, capsys):
+    failures = load_script("tabletop_failures")
+    failures.main([str(tiny_tabletop_runs / "unildr"), "--family", "stack", "--n", "3"])
+    lines = capsys.readouterr().out.splitlines()[1:]
+    counts = {ln.strip().rsplit(": ", 1)[0]: int(ln.rsplit(": ", 1)[1]) for ln in lines}
+    assert list(counts) == list(failures.OUTCOMES) and sum(counts.values()) == 3
+    with pytest.raises(SystemExit, match="--family must be one of"):
+        failures.main([str(tiny_tabletop_runs / "unildr"), "--family", "sort", "--n", "1"])

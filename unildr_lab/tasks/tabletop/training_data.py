@@ -116,6 +116,9 @@ class TrainingData:
             self._encoded_here += 1
             if self._path is not None and self._encoded_here >= FILL_SHARE * self.n_frames:
                 self.fill(task)
+        return self._frame(task, d, t)
+
+    def _frame(self, task, d: int, t: int) -> Encoded:
         return self.get(d, t, lambda demo: task.encode(task.observe(demo.scenes[t], demo.seed)))
 
     def hops(self, task, d: int) -> list[Encoded]:
@@ -140,7 +143,7 @@ class TrainingData:
         path, self._path = self._path, None         # no second fill, whatever happens
         for d, demo in enumerate(self.demos):
             for t in range(len(demo.scenes)):
-                self.get(d, t, lambda demo, t=t: task.encode(task.observe(demo.scenes[t], demo.seed)))
+                self._frame(task, d, t)
             self.hops(task, d)
             self.targets(d)
         if path is None:
