@@ -237,6 +237,23 @@ def test_periodic_evaluation_is_recorded_once_per_period(tmp_path):
         assert e["data_seed"] == held_out_seed(0)        # held-out data, never a training seed
 
 
+def test_periodic_evaluation_leaves_the_training_as_it_was(tmp_path):
+    """An evaluation may draw from the global RNG (a sampler's noise); the trainer restores
+    it, so a run with periodic evaluations ends with the same weights as one without."""
+    task = PointerChase()
+    evaluate = task.evaluate
+
+    def drawing(*a, **k):
+        torch.rand(8)                                     # as a sampler without a generator
+        return evaluate(*a, **k)
+
+    task.evaluate = drawing
+    run(tmp_path / "plain")
+    run(tmp_path / "evaluated", eval_n=4, eval_every=2, task=task)
+    assert_same_tensors(tensors(tmp_path / "plain" / "model.safetensors"),
+                        tensors(tmp_path / "evaluated" / "model.safetensors"))
+
+
 def test_evaluation_only_at_the_end_without_eval_every(tmp_path):
     run(tmp_path, eval_n=3)
     evals = json.loads((tmp_path / "metrics.json").read_text())["evals"]

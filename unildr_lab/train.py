@@ -205,8 +205,11 @@ class Trainer:
         return self.result
 
     def _evaluate(self) -> None:
+        """Evaluate, leaving the global RNG as it was: a run with periodic evaluations
+        trains exactly as one without (its noise draws come from that RNG)."""
         self.model.eval()
-        rec = {"step": self.result.step, **self.eval_fn(self.model)}
+        with torch.random.fork_rng(devices=[]):
+            rec = {"step": self.result.step, **self.eval_fn(self.model)}
         self.result.evals.append(rec)
         if self.on_eval is not None:
             self.on_eval(self)

@@ -22,7 +22,15 @@ from unildr_lab.tasks.tabletop import (
     success,
 )
 from unildr_lab.tasks.tabletop.expert import Z_TRAVEL, imagined_hops, plan_keyframes
-from unildr_lab.tasks.tabletop.families import NUMBERS, TEMPLATES, relay_path, roles, sample_scene
+from unildr_lab.tasks.tabletop.families import (
+    FUNCTION_WORDS,
+    NUMBERS,
+    TEMPLATES,
+    content_words,
+    relay_path,
+    roles,
+    sample_scene,
+)
 from unildr_lab.tasks.tabletop.observe import PAD_TINT, TABLE_RGB, _camera
 from unildr_lab.tasks.tabletop.scene import GRIPPER_RADIUS, HALF, MARKER_SIZE, MARKER_Z, Z_MIN
 
@@ -245,6 +253,23 @@ def test_roles_are_the_colours_the_instruction_names_in_every_family(config):
         assert all(sum(c >= 0 for c in r) == 2 for r in seen[f]), f   # two roles named
     hops = {env.reset(seed, "relay").hops for seed in range(80)}
     assert hops == set(range(1, config.relay_hops + 1))       # every hop-count word is read
+
+
+def test_content_words_keep_every_instruction_distinct_and_drop_only_function_words():
+    env, content = TabletopEnv(TabletopConfig(relay_hops=5, relay_pads=6)), {}
+    for f in FAMILIES:
+        for seed in range(150):
+            text = instruction(env.reset(seed, f))
+            words = content_words(text)
+            assert words.split() == [w for w in text.split() if w not in FUNCTION_WORDS]
+            assert len(words.split()) == (4 if f == "relay" else 3), text
+            content.setdefault(words, set()).add(text)
+    assert all(len(texts) == 1 for texts in content.values())    # no two instructions collide
+    assert len(content) > 100
+    assert content_words("put the red block on the pad one hop from the blue pad") == "put red one blue"
+    assert content_words("stack the red block on the green block") == "stack red green"
+    with pytest.raises(ValueError, match="not a tabletop instruction"):
+        content_words("put the red block on the big pad")
 
 
 def test_roles_refuse_what_no_template_gives():

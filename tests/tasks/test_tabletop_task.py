@@ -70,7 +70,8 @@ def test_config_round_trips_and_rejects_bad_values(task):
     for bad in (dict(families=("fly",)), dict(families=("push",)), dict(observation="later"),
                 dict(demo_seed=10**9), dict(ratios=(0,)), dict(max_steps=(5,)),
                 dict(action_scale=(1.0,) * 6), dict(image_size=30), dict(hop_modalities=()),
-                dict(hop_modalities=("smell",)), dict(hop_modalities=("state", "state"))):
+                dict(hop_modalities=("smell",)), dict(hop_modalities=("state", "state")),
+                dict(instruction_words="some")):
         with pytest.raises(ValueError):
             Tabletop(**bad)
 
@@ -444,6 +445,16 @@ def test_ground_flags_the_tokens_the_instruction_names(task):
     assert n_flags == {"pick_place": 2, "stack": 2, "relay": 2, "sort": 0}
     with pytest.raises(ValueError, match="not a tabletop instruction"):
         task.ground(enc.cloud, "fly to the moon")
+
+
+def test_x_reads_the_instructions_content_words_unless_told_all(task):
+    whole = Tabletop(**{**TINY_TASK, "instruction_words": "all"})
+    text = "put the red block on the pad two hops from the blue pad"
+    for t, words in ((task, "put red two blue"), (whole, text)):
+        assert torch.equal(t.instruction_ids(text), t.vocab.encode(words))
+    assert len(task.instruction_ids(text)) == 4 and len(whole.instruction_ids(text)) == 13
+    for ex in task.batch(0, 6, 0):                                  # a training x reads them too
+        assert ex.inputs[0].data.shape[0] == (4 if ex.meta["family"] == "relay" else 3)
 
 
 def test_pointcloud_teacher_steps_carry_the_instructions_flags(task):

@@ -19,6 +19,7 @@ TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training 
 EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
 _DEMO_SEED_STRIDE = 1_000_003                       # demo_scene_seed: seed * stride + i
 OBSERVATIONS = ("reasoning", "decision")
+INSTRUCTION_WORDS = ("content", "all")
 HOP_VIEWS = ("local", "table")
 CLOUD_ENCODERS = ("palette", "palette-colour", "palette-objects", "random")
 
@@ -69,6 +70,10 @@ class TabletopTaskConfig:
                        scene in x by one block's position, a small part of its thought block
                        that the generator's error swamps; the close-up *is* the look-up's
                        result (this pad, and the colour its marker names next).
+    instruction_words: "content" (default; :func:`.families.content_words`: the verb and the
+                       slots, 3-4 tokens) or "all" (the whole sentence, 8-13 tokens). The
+                       instruction's tokens are read in two passes of every training step;
+                       the function words carry nothing the template does not fix.
     action_horizon:    H, actions per chunk.
     ratios:            reasoning-to-action ratios r mixed in training (delta in [0, r)).
     reason_every:      one reasoning update per this many decisions at evaluation (paper: 4).
@@ -102,6 +107,7 @@ class TabletopTaskConfig:
     step_order: tuple[str, ...] = ("state", "pointcloud", "image")
     hop_modalities: tuple[str, ...] = ("state",)
     hop_view: str = "local"
+    instruction_words: str = "content"
     action_horizon: int = 4
     ratios: tuple[int, ...] = (1, 2, 4)
     reason_every: int = 4
@@ -169,6 +175,9 @@ class TabletopTaskConfig:
             raise ValueError(f"ratios must be positive ints, got {self.ratios}")
         if self.cloud_encoder not in CLOUD_ENCODERS:
             raise ValueError(f"cloud_encoder must be one of {CLOUD_ENCODERS}, got {self.cloud_encoder!r}")
+        if self.instruction_words not in INSTRUCTION_WORDS:
+            raise ValueError(f"instruction_words must be one of {INSTRUCTION_WORDS}, "
+                             f"got {self.instruction_words!r}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
         if len(self.action_scale) != ACTION_DIM or len(self.action_offset) != ACTION_DIM:

@@ -51,6 +51,10 @@ WORDS: tuple[str, ...] = tuple(
     )
 )
 
+#: Words every template fixes in place, so they tell a policy nothing the other words do not:
+#: :func:`content_words` drops them (``hop`` / ``hops`` agree with the hop count).
+FUNCTION_WORDS = frozenset({"the", "block", "on", "pad", "from", "hop", "hops", "of", "its"})
+
 PLACE_LOW, PLACE_HIGH = 0.12, 0.88  # object centres are sampled inside this square
 REST_TOL = 1e-3  # a block "rests" at a height when it is within this of it
 
@@ -94,6 +98,18 @@ def roles(text: str) -> tuple[int, int, int]:
             colour = {k: COLOURS.index(v) for k, v in slots.items() if k in ("subject", "target", "start")}
             return colour.get("subject", -1), colour.get("target", -1), colour.get("start", -1)
     raise ValueError(f"roles: not a tabletop instruction: {text!r}")
+
+
+def content_words(text: str) -> str:
+    """The instruction without its :data:`FUNCTION_WORDS`, e.g. ``"put red two blue"`` for
+    ``"put the red block on the pad two hops from the blue pad"``: the verb and the slots,
+    which still name the template (its verb and slot count) and every role. A policy reads
+    these (``TabletopTaskConfig.instruction_words``): the function words are most of an
+    instruction's tokens and, since x is read in two of the three passes, a large part of a
+    training step's tokens (``experiments/step_time.py``). A text that is not a tabletop
+    instruction is refused, as by :func:`roles`."""
+    roles(text)
+    return " ".join(w for w in text.split() if w not in FUNCTION_WORDS)
 
 
 def _rests_in_pad(scene: Scene, block: int, pad: int) -> bool:

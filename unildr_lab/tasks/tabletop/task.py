@@ -65,7 +65,7 @@ from .encoders import (
     encode_state,
 )
 from .expert import Demo, imagined_hops, make_demos, pose_actions, pose_targets, run_expert
-from .families import WORDS, roles
+from .families import WORDS, content_words, roles
 from .observe import STATE_DIM, local_cloud, point_cloud, render, robot_state
 from .scene import Scene
 from .sim import ACTION_DIM, TabletopConfig, TabletopEnv
@@ -204,7 +204,8 @@ class Tabletop:
 
     def instruction_ids(self, text: str) -> Tensor:
         if text not in self._instr:
-            self._instr[text] = self.vocab.encode(text)
+            words = content_words(text) if self.cfg.instruction_words == "content" else text
+            self._instr[text] = self.vocab.encode(words)
         return self._instr[text]
 
     def inputs(self, enc: Encoded, instruction: str) -> list[Piece]:
