@@ -29,6 +29,18 @@ def test_curve_prints_an_evaluation_every_interval(capsys):
         assert 0 <= acc <= 1 and "by hops {" in ln and "'diff'" in ln
 
 
+def test_curve_follows_a_tabletop_run_and_keeps_it(capsys, tmp_path):
+    curve = load_curve()
+    curve.main(["--task", "tabletop", "--steps", "2", "--every", "2", "--n", "3", "--out", str(tmp_path),
+                "t.demos_per_family=2", "t.max_steps=[5, 5, 5]", "m.hidden_size=32", "m.num_layers=1",
+                "m.num_heads=2", "m.action_steps=2", "r.batch_size=4"])
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("step")]
+    assert len(lines) == 1 and lines[0].startswith("step     2")
+    assert 0 <= float(re.search(r"success (\d\.\d+)", lines[0]).group(1)) <= 1
+    assert "by family {'pick_place'" in lines[0] and "by hops {" in lines[0]
+    assert (tmp_path / "model.safetensors").exists() and (tmp_path / "metrics.json").exists()
+
+
 def test_curve_fields_are_typed_and_bad_ones_named():
     curve = load_curve()
     t, m, r = curve.parse_fields(["t.grid=3", "t.distinct_colours=false", "m.d_latent=8", "r.lr=0.003",

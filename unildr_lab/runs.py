@@ -188,6 +188,11 @@ def _summary(metrics: dict) -> dict:
     return {k: v for k, v in metrics.items() if k != "correct"}
 
 
+#: Task-config fields added with a new default: the value a run saved before the field existed
+#: was trained with, so an older config is read as it was trained, never with the new default.
+SAVED_BEFORE = {"tabletop": {"instruction_words": "all"}}
+
+
 def load_run(folder: Path):
     """``(model, task, config_json)`` of a checkpoint folder written by :func:`train`."""
     model, cfg_json = load_model(folder)
@@ -195,7 +200,8 @@ def load_run(folder: Path):
     if "task" not in cfg_json:
         raise CheckpointError(f"{where} names no 'task': not a run written by `unildr-lab train`")
     try:
-        task = get_task(cfg_json["task"], **cfg_json.get("task_config", {}))
+        task = get_task(cfg_json["task"], **{**SAVED_BEFORE.get(cfg_json["task"], {}),
+                                             **cfg_json.get("task_config", {})})
     except TypeError as err:            # a task_config field this version does not know
         raise CheckpointError(f"{where}: task_config does not fit task {cfg_json['task']!r}: {err}") from None
     janus_run.prepare(task, model, fresh=False)         # the images as the run saw them

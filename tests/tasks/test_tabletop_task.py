@@ -668,6 +668,11 @@ def test_tiny_model_trains_and_reloads(task, variant, tmp_path, monkeypatch):
     again, task2, cfg = load_run(tmp_path)
     assert cfg["task"] == "tabletop" and task2.cfg == task.for_config(model.cfg).cfg   # direct: decision time
     assert again.cfg == model.cfg and again.cfg.reasoning == (variant == "unildr")
+    if variant == "unildr":             # a run saved before instruction_words read whole sentences
+        saved = json.loads((tmp_path / "config.json").read_text())
+        assert saved["task_config"].pop("instruction_words") == "content"
+        (tmp_path / "config.json").write_text(json.dumps(saved))
+        assert load_run(tmp_path)[1].cfg.instruction_words == "all"
 
 
 @pytest.mark.parametrize("variant", ["unildr", "direct"])
