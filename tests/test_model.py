@@ -133,8 +133,7 @@ def test_passes_two_and_three_in_one_call_equal_each_pass_in_its_own(output):
         else:
             terms = (*model._continuation(data, z, xs), model._diffusion(data, z, xs))
         sum(terms).backward()
-        grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
-        results.append((terms, grads))
+        results.append((terms, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
     (a, ga), (b, gb) = results
     assert all(float(t) > 0 for t in a)
     for x, y in zip(a, b, strict=True):
