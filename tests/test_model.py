@@ -114,35 +114,6 @@ def test_loss_terms(lambdas):
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
-@pytest.mark.usefixtures("float64")
-@pytest.mark.parametrize("output", ["text", "action"])
-def test_passes_two_and_three_in_one_call_equal_each_pass_in_its_own(output):
-    """loss() runs the continuation and diffusion passes as items of one canvas; each computes
-    what it computes in a backbone call of its own (float64: ATOL_F64 / RTOL_F64, as packing),
-    with the same random draws, and so do the gradients."""
-    kw = dict(output="action", mot=True, action_horizon=3) if output == "action" else {}
-    model = model_for(diffusion_samples=2, **kw)
-    data = batch((0, 1, 3, 2), output=output)
-    results = []
-    for joint in (True, False):
-        model.zero_grad()
-        z, xs = model.encode(data), model._x_embeds(data)
-        torch.manual_seed(5)
-        if joint:
-            terms = model._continuation_and_diffusion(data, z, z, xs)
-        else:
-            terms = (*model._continuation(data, z, xs), model._diffusion(data, z, xs))
-        sum(terms).backward()
-        results.append((terms, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
-    (a, ga), (b, gb) = results
-    assert all(float(t) > 0 for t in a)
-    for x, y in zip(a, b, strict=True):
-        torch.testing.assert_close(x, y, rtol=RTOL_F64, atol=ATOL_F64)
-    assert ga.keys() == gb.keys()
-    for n in ga:
-        torch.testing.assert_close(ga[n], gb[n], rtol=RTOL_F64, atol=ATOL_F64, msg=lambda m, n=n: f"{n}: {m}")
-
-
 def test_gradients_reach_the_encoder_from_continuation_not_from_diffusion():
     model = model_for()
     data = batch((2, 3, 1))

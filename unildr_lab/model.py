@@ -174,36 +174,26 @@ class UniLaDiR(nn.Module):
     def _diffusion(self, examples, z_star, xs, estimates: bool = False):
         """``L_diff``; with ``estimates``, also the generator's clean estimate of every block,
         detached, one (K_b, Q, d) per example: ``(loss, [z_hat_b])``."""
-        if sum(z.shape[0] for z in z_star) == 0:
+        cfg = self.cfg
+        Ks = [z.shape[0] for z in z_star]
+        if sum(Ks) == 0:
             zero = self.embed.latent_in.weight.new_zeros(())
             return (zero, [z.detach() for z in z_star]) if estimates else zero
-        layouts = self._diffusion_layouts(z_star, xs)
-        canvas = Canvas(layouts, self.cfg.hidden_size, self.embed.latent_in.weight)
-        reads = self._diffusion_put(canvas, 0, layouts, z_star, xs)
-        return self._diffusion_read(canvas, self._run(canvas.build()), reads, estimates)
-
-    def _diffusion_layouts(self, z_star, xs) -> list:
-        cfg = self.cfg
-        return [diffusion_mask(x.shape[0], cfg.n_query, z.shape[0], cfg.diffusion_samples)
-                for x, z in zip(xs, z_star, strict=True)]
-
-    def _diffusion_put(self, canvas: Canvas, base: int, layouts, z_star, xs) -> tuple:
-        """Draw the noisy blocks and put the pass's segments on ``canvas`` as its items
-        ``base .. base + B - 1``; returns what :meth:`_diffusion_read` needs."""
-        cfg, M = self.cfg, self.cfg.diffusion_samples
-        Ks = [z.shape[0] for z in z_star]
+        M = cfg.diffusion_samples
         z_all = torch.cat([z for z in z_star if z.shape[0]])                 # (N, Q, d)
         N = z_all.shape[0]
         nb = self.generator.training_inputs(z_all, M, self.noise_seeds)      # sg(z*) inside
         noisy = self.embed.block(nb.z_in, "noisy", nb.t)                     # (M * N, Q, D)
         clean = self.embed.block(z_all.detach(), "clean")                    # (N, Q, D)
+        layouts = [diffusion_mask(x.shape[0], cfg.n_query, K, M) for x, K in zip(xs, Ks, strict=True)]
+        canvas = Canvas(layouts, cfg.hidden_size, self.embed.latent_in.weight)
         spans: dict[str, list] = {"input": [], "noisy": [], "clean": []}
         src: dict[str, list[int]] = {"noisy": [], "clean": []}     # rows of the noisy / clean blocks
         n0 = 0
         for b, (_, segs) in enumerate(layouts):
             copy = 0                                               # draw m of a block: row m * N + n
             for seg in segs:
-                spans[seg.kind].append((base + b, seg.start, seg.length))
+                spans[seg.kind].append((b, seg.start, seg.length))
                 if seg.kind == "noisy":
                     src["noisy"].append(copy * N + n0 + seg.step - 1)
                     copy += 1
@@ -214,35 +204,14 @@ class UniLaDiR(nn.Module):
         canvas.put_spans(spans["input"], torch.cat(xs))
         for kind, blocks in (("noisy", noisy), ("clean", clean)):
             canvas.put_spans(spans[kind], blocks[torch.tensor(src[kind])].reshape(-1, cfg.hidden_size))
+        h = self._run(canvas.build())
         by_row = [spans["noisy"][j] for j in sorted(range(M * N), key=src["noisy"].__getitem__)]
-        return nb, by_row, N, Ks, z_all.dtype
-
-    def _diffusion_read(self, canvas: Canvas, h: Tensor, reads: tuple, estimates: bool = False):
-        """The loss (and with ``estimates`` the clean estimates) from the pass's hidden states."""
-        nb, by_row, N, Ks, dtype = reads
-        pred = self.heads.velocity(h[canvas.rows(by_row, h.device).view(-1, self.cfg.n_query)])  # as nb
+        pred = self.heads.velocity(h[canvas.rows(by_row, h.device).view(-1, cfg.n_query)])  # as nb
         loss = self.generator.loss(pred, nb)
         if not estimates:
             return loss
-        z_hat = self.generator.estimate(pred.detach(), nb)[:N].to(dtype)         # draw 0: (N, Q, d)
+        z_hat = self.generator.estimate(pred.detach(), nb)[:N].to(z_all.dtype)    # draw 0: (N, Q, d)
         return loss, list(z_hat.split(Ks))
-
-    def _continuation_and_diffusion(self, examples, z_star, z_target, xs):
-        """Passes 2 and 3 in one backbone call: both passes' examples are items of one canvas
-        (packed into shared rows, each with its own mask and positions, nothing across items),
-        so each token computes what it computes in its own pass, and the fixed cost of a
-        backbone call is paid once. The random draws keep their order (pass 2's, then pass 3's)."""
-        from .continuation import fill, layout, losses
-        if sum(z.shape[0] for z in z_target) == 0:
-            return (*continuation_losses(self, examples, z_star, xs), self._diffusion(examples, z_target, xs))
-        B = len(examples)
-        cont_layouts, tsteps = layout(self.cfg, examples, z_star, xs)
-        diff_layouts = self._diffusion_layouts(z_target, xs)
-        canvas = Canvas(cont_layouts + diff_layouts, self.cfg.hidden_size, self.embed.latent_in.weight)
-        g = fill(self, canvas, cont_layouts, tsteps, examples, z_star, xs)
-        reads = self._diffusion_put(canvas, B, diff_layouts, z_target, xs)
-        h = self._run(canvas.build())
-        return (*losses(self, h, g), self._diffusion_read(canvas, h, reads))
 
     # --- the joint objective -------------------------------------------------------------
     def loss(self, examples: list[Example], diffusion: bool = True,
@@ -264,12 +233,10 @@ class UniLaDiR(nn.Module):
             pick = (torch.rand(len(examples)) < cfg.predicted_chain).tolist()
             z_read = [zh if p else z for z, zh, p in zip(z_star, z_hat, pick, strict=True)]
             cont, out, stop = self._continuation(examples, z_read, xs)
-        elif diffusion and cfg.reasoning:
-            cont, out, stop, diff = self._continuation_and_diffusion(
-                examples, z_star, self.diffusion_targets(examples, z_star), xs)
         else:
             cont, out, stop = self._continuation(examples, z_star, xs)
-            diff = cont * 0
+            diff = (self._diffusion(examples, self.diffusion_targets(examples, z_star), xs)
+                    if diffusion and cfg.reasoning else cont * 0)
         total = cont + cfg.lambda_y * out + cfg.lambda_stop * stop + cfg.lambda_diff * diff
         return LossTerms(cont, out, stop, diff, total)
 
