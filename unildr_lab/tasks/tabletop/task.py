@@ -345,7 +345,7 @@ class Tabletop:
         """UniLaDiRConfig fields of this toy, shared by every variant: the MoT action expert,
         thought blocks of one token (as pointer-chase: each block carries one keyframe's
         step), room for the longest relay chain (hops + the next keyframe's three steps);
-        ``ode_steps=3``, ``diffusion_samples=4``: see the design notes (``l2`` / ``cosine``
+        ``ode_steps=3``, ``diffusion_samples=2``: see the design notes (``l2`` / ``cosine``
         keep one draw, :func:`unildr_lab.runs.model_config`); ``diffusion_warmup``: see docs/tabletop.md."""
         hops = self.sim_config.relay_hops if "relay" in self.cfg.families else 0
         return dict(output="action", mot=True, action_dim=ACTION_DIM,
@@ -355,12 +355,12 @@ class Tabletop:
                     max_answer_tokens=1,
                     max_target_tokens=max(8, self.cloud_encoder.n_tokens, self.image_encoder.n_tokens),
                     ode_steps=3, action_steps=10, flow_prediction="clean", action_prediction="clean",
-                    diffusion_samples=4, diffusion_warmup=1 / 3)
+                    diffusion_samples=2, diffusion_warmup=1 / 3)
 
     def train_preset(self) -> dict:
-        """TrainConfig fields of this toy, shared by every variant. 4500 steps: a seed that
+        """TrainConfig fields of this toy, shared by every variant. 4000 steps: a seed that
         leaves the relay look-up's plateau late is still on it at 3000 (docs/tabletop.md)."""
-        return dict(steps=4500, batch_size=32, lr=3e-3)
+        return dict(steps=4000, batch_size=32, lr=3e-3)
 
     # --- evaluation ----------------------------------------------------------------------
     def eval_episodes(self, n: int, data_seed: int) -> tuple[list[int], list[str]]:
