@@ -3,7 +3,7 @@
 
     python experiments/curve.py --variant direct --steps 1500 --every 250 \\
         t.grid=3 t.n_colours=6 t.distinct_colours=false t.max_hops=1 r.batch_size=64
-    python experiments/curve.py --task tabletop --steps 4500 --every 500 --n 150 --seed 1 m.num_layers=2
+    python experiments/curve.py --task tabletop --steps 4000 --every 500 --n 150 --seed 1 m.num_layers=2
 
 ``t.FIELD=V`` sets a field of the task config, ``m.FIELD=V`` of the model preset,
 ``r.FIELD=V`` of the ``TrainConfig`` preset (values are read as JSON where they parse, e.g.
