@@ -140,6 +140,9 @@ def test_verdict():
     assert verdict(b, a).startswith("does not agree")
     assert verdict({"mean": 0.62, "std": 0.05}, b).startswith("same direction")
     assert verdict(None, b) == "—"
+    one, other = {"mean": 0.8, "std": 0.0, "seeds": 1}, {"mean": 0.6, "std": 0.0, "seeds": 1}
+    assert verdict(one, other).startswith("same direction, one seed")    # std 0 is no spread
+    assert verdict(other, one).startswith("does not agree")
 
 
 def test_cli_reproduce_rejects_unknown_analysis(capsys):

@@ -237,12 +237,15 @@ def _fmt(s: dict | None, per_seed: bool = False) -> str:
 def verdict(method: dict | None, other: dict | None) -> str:
     """How the toy's method compares with another variant: by the mean, and whether the gap
     exceeds the larger spread over seeds; with the gap relative to the variant's mean (the
-    paper reports relative gains, e.g. +16.3 % for flow over L2)."""
+    paper reports relative gains, e.g. +16.3 % for flow over L2). With one seed there is no
+    spread to compare the gap with, so no gap is called agreement."""
     if method is None or other is None:
         return "—"
     gap = method["mean"] - other["mean"]
     spread = max(method["std"], other["std"])
     rel = f", {100 * gap / other['mean']:+.1f}% relative" if other["mean"] > 0 else ""
+    if gap > 0 and min(method.get("seeds", 2), other.get("seeds", 2)) < 2:
+        return f"same direction, one seed: no spread to judge it by ({gap:+.3f}{rel})"
     if gap > spread:
         return f"agrees ({gap:+.3f}{rel})"
     if gap > 0:
@@ -268,7 +271,7 @@ def results_markdown(rows: list[dict], meta: dict) -> str:
              "tabletop: rollout success)",
              "- table cells: mean ± std over seeds (each seed's value in seed order)",
              "- verdict: the method's mean minus the variant's; 'agrees' only when the gap exceeds the "
-             "larger std over seeds"]
+             "larger std over seeds (never with one seed)"]
     left = [t for t in TASKS if t not in tasks]
     if left:
         lines.append(f"- this run covers {', '.join(tasks)} only; not run: {', '.join(left)}")
