@@ -6,17 +6,8 @@ import json
 import pytest
 
 from unildr_lab import cli
-from unildr_lab.reproduce import (
-    ANALYSES,
-    COLUMNS,
-    FULL,
-    QUICK,
-    Plan,
-    canonical,
-    reproduce,
-    summarise,
-    verdict,
-)
+from unildr_lab.analyses import ANALYSES, COLUMNS, merge, results_markdown, summarise, verdict
+from unildr_lab.reproduce import FULL, QUICK, Plan, canonical, reproduce
 from unildr_lab.seeds import held_out_seed
 from unildr_lab.variants import INTERVENTIONS, VARIANTS
 
@@ -81,7 +72,6 @@ def test_results_md_numbers_come_from_results_json(done):
     assert f"{s['mean']:.3f} ± {s['std']:.3f}" in md
     assert stored["meta"]["commit"] in md and "unildr-lab reproduce" in md
     # edit results.json and re-render: RESULTS.md follows the file, not the run
-    from unildr_lab.reproduce import results_markdown
     for r in stored["rows"]:
         if r["variant"] == "direct":
             r["value"] = 0.123
@@ -118,6 +108,63 @@ def test_report_rewrites_results_md_from_results_json(done, tmp_path):
     assert "0.321 ± 0.000" in md and stored["meta"]["commit"] in md
     assert (tmp_path / "baseline.png").stat().st_size > 0
     assert cli.main(["reproduce", "--report", "--out", str(tmp_path / "nothing")]) == 2
+
+
+def _relabelled(stored: dict, task: str, commit: str, command: str) -> dict:
+    """``stored`` as if another invocation, at another commit, had produced it for ``task``."""
+    rows = [{**r, "task": task, "commit": commit, "value": round(1 - r["value"], 3)} for r in stored["rows"]]
+    meta = {**stored["meta"], "commit": commit, "command": command, "wall_seconds": 7.0,
+            "plan": {**stored["meta"]["plan"], "tasks": [task]}}
+    return {**stored, "meta": meta, "rows": rows}
+
+
+def test_merge_joins_invocations_of_different_tasks(done, tmp_path):
+    root, _ = done
+    from unildr_lab import docs_gen
+
+    pc = json.loads((root / "figures" / "results.json").read_text())
+    (tmp_path / "tt").mkdir()
+    tt = _relabelled(pc, "tabletop", "abc1234", "unildr-lab reproduce --tasks tabletop")
+    (tmp_path / "tt" / "results.json").write_text(json.dumps(tt))
+    out = tmp_path / "joined"
+    assert cli.main(["reproduce", "--merge", str(root / "figures"), str(tmp_path / "tt"),
+                     "--out", str(out)]) == 0
+    joined = json.loads((out / "results.json").read_text())
+    meta = joined["meta"]
+    assert meta["plan"]["tasks"] == ["pointer-chase", "tabletop"]
+    assert [m["command"] for m in meta["parts"]] == [pc["meta"]["command"], tt["meta"]["command"]]
+    assert meta["wall_seconds"] == round(pc["meta"]["wall_seconds"] + 7.0, 1)
+    # every row keeps the commit it was produced at, in the json and the csv
+    assert {(r["task"], r["commit"]) for r in joined["rows"]} == {
+        ("pointer-chase", pc["meta"]["commit"]), ("tabletop", "abc1234")}
+    with open(out / "results.csv") as f:
+        assert {r["commit"] for r in csv.DictReader(f) if r["task"] == "tabletop"} == {"abc1234"}
+    md = (out / "RESULTS.md").read_text()
+    for task, src in (("pointer-chase", pc), ("tabletop", tt)):
+        s = summarise(src["rows"], task, "unildr")
+        assert f"{s['mean']:.3f} ± {s['std']:.3f}" in md
+        assert src["meta"]["command"] in md and src["meta"]["commit"] in md
+    table = docs_gen.headline_table(joined)
+    assert "abc1234" in table and pc["meta"]["commit"] in table and "not run" not in table
+    # a joined file joins again (its parts are kept, not nested)
+    again = merge([out], tmp_path / "again")
+    assert [m["commit"] for m in again["meta"]["parts"]] == [pc["meta"]["commit"], "abc1234"]
+
+
+def test_merge_refuses_mixed_plans(done, tmp_path, capsys):
+    root, _ = done
+    pc = json.loads((root / "figures" / "results.json").read_text())
+    with pytest.raises(ValueError, match="pointer-chase is in both"):
+        merge([root / "figures", root / "figures"], tmp_path / "o")
+    other = _relabelled(pc, "tabletop", "abc1234", "x")
+    other["meta"]["plan"]["seeds"] = [0]
+    (tmp_path / "tt").mkdir()
+    (tmp_path / "tt" / "results.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="seeds"):
+        merge([root / "figures", tmp_path / "tt"], tmp_path / "o")
+    assert cli.main(["reproduce", "--merge", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_aliases_share_one_run():

@@ -92,8 +92,20 @@ def _regenerate_docs(out: Path) -> None:
 def _cmd_reproduce(args) -> int:
     from dataclasses import replace
 
-    from .reproduce import FULL, QUICK, report, reproduce
+    from .analyses import merge, report
+    from .reproduce import FULL, QUICK, reproduce
 
+    if args.merge:
+        try:
+            res = merge([Path(m) for m in args.merge], Path(args.out),
+                        command=f"unildr-lab reproduce --merge {' '.join(args.merge)} --out {args.out}")
+        except (FileNotFoundError, ValueError) as err:
+            print(f"reproduce --merge: {err}", file=sys.stderr)
+            return 2
+        print(f"reproduce --merge: {len(res['rows'])} rows of {', '.join(res['meta']['plan']['tasks'])} -> "
+              f"{args.out}/results.json, results.csv, RESULTS.md")
+        _regenerate_docs(Path(args.out))
+        return 0
     if args.report:
         try:
             stored = report(Path(args.out))
@@ -181,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", default=None)
     d.set_defaults(func=_cmd_diagnose)
 
-    from .reproduce import ANALYSES
+    from .analyses import ANALYSES
 
     r = sub.add_parser("reproduce", help="train and evaluate every ablation, 3 seeds; write figures/")
     r.add_argument("--quick", action="store_true", help="a small version: 1 seed, short training")
@@ -194,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true")
     r.add_argument("--report", action="store_true",
                    help="only rewrite RESULTS.md and the figures from --out/results.json")
+    r.add_argument("--merge", nargs="+", metavar="DIR", default=None,
+                   help="join the results.json of DIRs (each covering other tasks) into --out")
     r.set_defaults(func=_cmd_reproduce)
 
     v = sub.add_parser("variants", help="list the named variants (ablation presets)")

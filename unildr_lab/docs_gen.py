@@ -19,8 +19,8 @@ docs/tabletop.md   ``tabletop``: the VLA toy's status    ``figures/tabletop.json
 
 The headline table compares the method with every other variant of each analysis of the
 stored plan, and the intact chain with each latent intervention, by the same numbers and the
-same verdict that ``figures/RESULTS.md`` gives (:func:`unildr_lab.reproduce.summarise`,
-:func:`unildr_lab.reproduce.verdict`). The benchmark tables are ``benchmarks/run.py``'s own
+same verdict that ``figures/RESULTS.md`` gives (:func:`unildr_lab.analyses.summarise`,
+:func:`unildr_lab.analyses.verdict`). The benchmark tables are ``benchmarks/run.py``'s own
 ``table()``. Nothing here trains, evaluates or times anything.
 """
 
@@ -33,7 +33,7 @@ import re
 import sys
 from pathlib import Path
 
-from .reproduce import ANALYSES, METRIC, summarise, verdict
+from .analyses import ANALYSES, METRIC, parts, summarise, verdict
 from .variants import INTERVENTIONS, VARIANTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,8 +107,9 @@ def headline_table(results: dict) -> str:
                        f"{_short(verdict(base, other))} |")
         out.append("")
     left = [t for t in METRIC if t not in meta["plan"]["tasks"]]
-    out.append(f"From `{RESULTS_JSON}`, written by `{meta.get('command', 'unildr-lab reproduce')}` at "
-               f"commit `{meta['commit']}`" + (f"; not run: {', '.join(left)}" if left else "")
+    made = "; ".join(f"`{m.get('command', 'unildr-lab reproduce')}` at commit `{m['commit']}`"
+                     for m in parts(meta))
+    out.append(f"From `{RESULTS_JSON}`, written by {made}" + (f"; not run: {', '.join(left)}" if left else "")
                + ". 'agrees': the gap exceeds the larger std over seeds; per-seed values and the "
                "paper's numbers are in [`figures/RESULTS.md`](figures/RESULTS.md).")
     return "\n".join(out) + "\n"
