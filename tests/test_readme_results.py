@@ -27,12 +27,14 @@ def test_every_generated_block_is_current():
 def test_the_table_names_every_compared_variant_with_its_mean():
     results = json.loads((ROOT / "figures" / "results.json").read_text())
     table = docs_gen.headline_table(results)
-    for name in results["meta"]["plan"]["analyses"]:
-        spec = docs_gen.ANALYSES[name]
-        for v in spec["variants"]:
-            s = docs_gen.summarise(results["rows"], "pointer-chase", v)
-            if v != spec["method"] and s is not None:
-                assert f"`{v}` | {s['mean']:.3f} ± {s['std']:.3f}" in table, v
+    for task in results["meta"]["plan"]["tasks"]:
+        section = table.split(f"**{task}**")[1].split("**")[0]       # this task's rows only
+        for name in results["meta"]["plan"]["analyses"]:
+            spec = docs_gen.ANALYSES[name]
+            for v in spec["variants"]:
+                s = docs_gen.summarise(results["rows"], task, v)
+                if v != spec["method"] and s is not None:
+                    assert f"`{v}` | {s['mean']:.3f} ± {s['std']:.3f}" in section, (task, v)
 
 
 def test_a_changed_value_makes_the_check_fail(tmp_path):
