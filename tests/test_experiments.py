@@ -149,3 +149,25 @@ def test_tabletop_failures_sorts_every_rollout(tiny_tabletop_runs, capsys):
     assert list(counts) == list(failures.OUTCOMES) and sum(counts.values()) == 3
     with pytest.raises(SystemExit, match="--family must be one of"):
         failures.main([str(tiny_tabletop_runs / "unildr"), "--family", "sort", "--n", "1"])
+
+
+def test_compile_time_times_three_windows_and_names_a_failing_batch(capsys, monkeypatch):
+    compile_time = load_script("compile_time")
+    small = ["--batches", "12", "m.hidden_size=16", "m.num_layers=1", "r.batch_size=2"]
+    compile_time.main(["eager", *small])
+    out = capsys.readouterr().out
+    assert "eager unildr" in out and "first 12 steps" in out
+    assert len(out.split("ms a step ")[1].split(" / ")) == 3
+    calls = []
+    real = compile_time.UniLaDiR.loss
+
+    def third_fails(self, batch):           # a compiled step that breaks on one batch's shapes
+        calls.append(1)
+        if len(calls) == 3:
+            raise AssertionError("expected size 2==2, stride 1==2\nmore")
+        return real(self, batch)
+    monkeypatch.setattr(compile_time.UniLaDiR, "loss", third_fails)
+    with pytest.raises(SystemExit, match="the step on batch 2 failed: AssertionError: expected size"):
+        compile_time.main(["eager", *small])
+    with pytest.raises(SystemExit):
+        compile_time.main(["eager", "--batches", "5"])

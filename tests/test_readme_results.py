@@ -85,3 +85,18 @@ def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
             r["by_hops"] = {"1": 0.5, "2": two, "3": two}
     text = docs_gen.tabletop_headline({"rows": rows})
     assert "`direct` is +27 ± 22 points" in text and "does not hold yet" in text
+
+
+def test_committed_results_are_the_merge_of_their_parts(tmp_path):
+    """figures/results.json is what `reproduce --merge` makes of figures/parts/*/results.json
+    (the command its meta names), so the joined table hides no edit of either half."""
+    from unildr_lab.analyses import merge
+
+    committed = json.loads((ROOT / "figures" / "results.json").read_text())
+    if "parts" not in committed["meta"]:
+        pytest.skip("figures/results.json is a single invocation's")
+    sources = committed["meta"]["command"].split("--merge ")[1].split(" --out")[0].split()
+    again = merge([ROOT / s for s in sources], tmp_path)
+    assert again["rows"] == committed["rows"]
+    assert {k: v for k, v in again["meta"].items() if k != "command"} == {
+        k: v for k, v in committed["meta"].items() if k != "command"}

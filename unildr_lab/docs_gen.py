@@ -33,7 +33,7 @@ import re
 import sys
 from pathlib import Path
 
-from .analyses import ANALYSES, METRIC, parts, summarise, verdict
+from .analyses import ANALYSES, COUNT_WORD, METRIC, parts, summarise, verdict
 from .variants import INTERVENTIONS, VARIANTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,7 +86,7 @@ def headline_table(results: dict) -> str:
         n = sorted({r["n"] for r in rows if r["task"] == task})
         out += [f"**{task}**: the method (`unildr`) reaches {metric} {_cell(base)} "
                 f"(mean ± std over {base['seeds'] if base else 0} training seeds, "
-                f"n = {', '.join(map(str, n))} held-out examples each).", "",
+                f"n = {', '.join(map(str, n))} {COUNT_WORD[task]} each).", "",
                 f"| analysis | compared with | its {metric} | method − it | toy vs the paper |",
                 "|---|---|---|---|---|"]
         for name in meta["plan"]["analyses"]:
@@ -107,9 +107,13 @@ def headline_table(results: dict) -> str:
                        f"{_short(verdict(base, other))} |")
         out.append("")
     left = [t for t in METRIC if t not in meta["plan"]["tasks"]]
-    made = "; ".join(f"`{m.get('command', 'unildr-lab reproduce')}` at commit `{m['commit']}`"
-                     for m in parts(meta))
-    out.append(f"From `{RESULTS_JSON}`, written by {made}" + (f"; not run: {', '.join(left)}" if left else "")
+    made = " and ".join(f"`{m.get('command', 'unildr-lab reproduce')}` at commit `{m['commit']}`"
+                        for m in parts(meta))
+    if "parts" in meta:
+        made = f"joined by `{meta['command']}` from {made}"
+    else:
+        made = f"written by {made}"
+    out.append(f"From `{RESULTS_JSON}`, {made}" + (f"; not run: {', '.join(left)}" if left else "")
                + ". 'agrees': the gap exceeds the larger std over seeds; per-seed values and the "
                "paper's numbers are in [`figures/RESULTS.md`](figures/RESULTS.md).")
     return "\n".join(out) + "\n"
