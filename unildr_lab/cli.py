@@ -89,33 +89,38 @@ def _regenerate_docs(out: Path) -> None:
             print(f"reproduce: updated {path}")
 
 
+def _rewrite_results(flag: str, out: Path, write, summary) -> int:
+    """``reproduce --report`` / ``--merge``: rewrite ``out`` from stored results (no training),
+    then the generated docs; a missing or mismatched results file is exit status 2."""
+    try:
+        res = write()
+    except (FileNotFoundError, ValueError) as err:
+        print(f"reproduce {flag}: {err}", file=sys.stderr)
+        return 2
+    print(f"reproduce {flag}: {summary(res)}")
+    _regenerate_docs(out)
+    return 0
+
+
 def _cmd_reproduce(args) -> int:
     from dataclasses import replace
 
     from .analyses import merge, report
     from .reproduce import FULL, QUICK, reproduce
 
+    out = Path(args.out)
     if args.merge:
-        try:
-            res = merge([Path(m) for m in args.merge], Path(args.out),
-                        command=f"unildr-lab reproduce --merge {' '.join(args.merge)} --out {args.out}")
-        except (FileNotFoundError, ValueError) as err:
-            print(f"reproduce --merge: {err}", file=sys.stderr)
-            return 2
-        print(f"reproduce --merge: {len(res['rows'])} rows of {', '.join(res['meta']['plan']['tasks'])} -> "
-              f"{args.out}/results.json, results.csv, RESULTS.md")
-        _regenerate_docs(Path(args.out))
-        return 0
+        cmd = f"unildr-lab reproduce --merge {' '.join(args.merge)} --out {args.out}"
+
+        def merged(res):
+            tasks = ", ".join(res["meta"]["plan"]["tasks"])
+            return f"{len(res['rows'])} rows of {tasks} -> {out}/results.json, results.csv, RESULTS.md"
+        sources = [Path(m) for m in args.merge]
+        return _rewrite_results("--merge", out, lambda: merge(sources, out, command=cmd), merged)
     if args.report:
-        try:
-            stored = report(Path(args.out))
-        except FileNotFoundError as err:
-            print(f"reproduce --report: {err}", file=sys.stderr)
-            return 2
-        print(f"reproduce --report: {len(stored['rows'])} rows of {args.out}/results.json -> "
-              f"{args.out}/RESULTS.md and the figures")
-        _regenerate_docs(Path(args.out))
-        return 0
+        return _rewrite_results("--report", out, lambda: report(out),
+                                lambda res: f"{len(res['rows'])} rows of {out}/results.json -> "
+                                            f"{out}/RESULTS.md and the figures")
     plan = QUICK if args.quick else FULL
     if args.tasks:
         plan = replace(plan, tasks=tuple(args.tasks))
