@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> None:
         task = task.for_config(cfg)
     torch.manual_seed(0)
     model = UniLaDiR(cfg)
-    opt = torch.optim.AdamW(model.parameters(), 1e-3)
+    opt = torch.optim.AdamW(model.parameters(), 1e-3, betas=(0.9, 0.95), foreach=True)  # as the trainer
     batch_size = {**task.train_preset(), **train_kw}["batch_size"]
     batches = [task.batch(i, batch_size, 0) for i in range(args.steps + 5)]
 

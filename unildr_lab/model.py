@@ -162,7 +162,8 @@ class UniLaDiR(nn.Module):
         return context_embeds(self.embed, self.cfg.hidden_size, ex)
 
     def _run(self, p: Packed) -> Tensor:
-        h = self.backbone(p.embeds, p.mask, p.positions, mot.expert_ids(self.cfg, p.experts))  # (B, L, D)
+        h = self.backbone(p.embeds, p.mask, p.positions, mot.expert_ids(self.cfg, p.experts),
+                          valid=p.valid)                                        # (B, L, D)
         return h.reshape(-1, h.shape[-1])                                       # (B*L, D)
 
     # --- pass 2: continuation prediction -------------------------------------------------

@@ -109,8 +109,10 @@ class Trainer:
         self.on_step = on_step
         self.on_eval = on_eval          # on_eval(trainer) after each evaluation (e.g. to print it)
         params = [p for p in model.parameters() if p.requires_grad]
+        # foreach: one multi-tensor kernel per update term instead of a loop over the parameters;
+        # the same per-element arithmetic, bit-identical weights (the CPU default is the loop)
         self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                     betas=(0.9, 0.95))
+                                     betas=(0.9, 0.95), foreach=True)
         self.result = TrainResult(step=0)
 
     # --- checkpoints ---------------------------------------------------------------------

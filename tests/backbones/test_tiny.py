@@ -167,6 +167,47 @@ def test_cache_reorder():
         assert torch.equal(r.layers[1][1][0], cache.layers[1][1][2])
 
 
+# --- padding rows ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("n_experts", [1, 2])
+def test_padding_rows_are_skipped_and_change_nothing(n_experts, float64):
+    """``valid`` leaves a packed pass's padding out of every projection: the valid rows' outputs
+    and every weight's gradient are those of the full pass up to float64 roundoff (GEMMs over
+    fewer rows, ATOL_F64), the padding rows come out zero, and their inputs reach nothing."""
+    rng = random.Random(0)
+    layouts = [random_layout(kind, rng)[0] for kind in KINDS]                 # five examples
+    L = max(len(m) for m in layouts)
+    mask = torch.eye(L, dtype=torch.bool).repeat(len(layouts), 1, 1)          # padding reads itself
+    valid = torch.zeros(len(layouts), L, dtype=torch.bool)
+    for b, m in enumerate(layouts):
+        mask[b, :len(m), :len(m)] = m
+        valid[b, :len(m)] = True
+    assert not valid.all()
+    ids = torch.randint(0, n_experts, valid.shape)
+    x = torch.randn(len(layouts), L, D)
+    out = {}
+    for name, v in (("full", None), ("skip", valid)):
+        net = backbone(n_experts)
+        xx = x.clone().requires_grad_(True)
+        h = net(xx, mask, expert_ids=ids, valid=v)
+        (h[valid] * torch.linspace(-1, 1, D)).sum().backward()             # padding unread
+        out[name] = h.detach(), [p.grad for p in net.parameters()], xx.grad
+    (h_full, g_full, x_full), (h_skip, g_skip, x_skip) = out["full"], out["skip"]
+    torch.testing.assert_close(h_skip[valid], h_full[valid], rtol=0, atol=ATOL_F64)
+    assert torch.equal(h_skip[~valid], torch.zeros_like(h_skip[~valid]))
+    for a, b in zip(g_skip, g_full, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=ATOL_F64)
+    torch.testing.assert_close(x_skip, x_full, rtol=0, atol=ATOL_F64)
+    assert torch.equal(x_skip[~valid], torch.zeros_like(x_skip[~valid]))
+
+
+def test_bad_valid_mask():
+    net = backbone()
+    mask = torch.ones(2, 3, 3, dtype=torch.bool)
+    with pytest.raises(BackboneError, match="valid must be a \\(2, 3\\) bool mask"):
+        net(torch.randn(2, 3, D), mask, valid=torch.ones(2, 3))
+
+
 # --- bad input ----------------------------------------------------------------------------------
 
 def test_bad_inputs():

@@ -2,12 +2,16 @@
 
     forward(inputs_embeds (B, L, D), attn_mask bool (L, L) or (B, L, L),
             position_ids (B, L) or (L,) = None, expert_ids (B, L) or (L,) = None,
-            cache: KVCache | None = None, update_cache: bool = True) -> hidden (B, L, D)
+            cache: KVCache | None = None, update_cache: bool = True,
+            valid (B, L) bool = None) -> hidden (B, L, D)
 
 ``attn_mask[b, i, j]`` is True iff position i may read position j (``docs/design.md#conventions``). With a
 cache, the mask covers the keys ``[cached; new]``: shape ``(B, L_new, L_past + L_new)``.
 ``expert_ids`` route each token to an expert of a mixture-of-transformers (0 = reasoning,
-1 = action); backbones with one expert ignore it.
+1 = action); backbones with one expert ignore it. ``valid`` marks the rows whose outputs the
+caller reads (a packed pass's padding is False): a backbone may skip the others, and their
+outputs are then unspecified (``tiny`` leaves them out of every projection and returns zeros
+there; Janus computes them as any row). A padding row must read only itself.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ class Backbone(Protocol):
 
     def forward(self, inputs_embeds: Tensor, attn_mask: Tensor, position_ids: Tensor | None = None,
                 expert_ids: Tensor | None = None, cache: KVCache | None = None,
-                update_cache: bool = True) -> Tensor: ...
+                update_cache: bool = True, valid: Tensor | None = None) -> Tensor: ...
 
     def new_cache(self) -> KVCache: ...
 
@@ -65,6 +69,16 @@ def check_expert_ids(expert_ids: Tensor | None, B: int, L: int, n_experts: int) 
                             f"{n_experts} expert(s), got values in [{int(expert_ids.min())}, "
                             f"{int(expert_ids.max())}]")
     return expert_ids
+
+
+def check_valid(valid: Tensor | None, B: int, L: int) -> Tensor | None:
+    """``valid`` as (B, L) bool, or None when absent or all True (nothing to skip)."""
+    if valid is None:
+        return None
+    if valid.dtype != torch.bool or valid.shape != (B, L):
+        raise BackboneError(f"valid must be a ({B}, {L}) bool mask, got {valid.dtype} of shape "
+                            f"{tuple(valid.shape)}")
+    return None if bool(valid.all()) else valid
 
 
 def check_inputs(inputs_embeds: Tensor, attn_mask: Tensor, hidden_size: int, max_positions: int,

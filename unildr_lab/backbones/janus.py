@@ -50,7 +50,7 @@ from torch import Tensor, nn  # noqa: E402
 from transformers import DynamicCache, JanusConfig, JanusForConditionalGeneration  # noqa: E402
 
 from ..mot import n_experts as mot_experts  # noqa: E402
-from .base import BackboneError, KVCache, check_expert_ids, check_inputs  # noqa: E402
+from .base import BackboneError, KVCache, check_expert_ids, check_inputs, check_valid  # noqa: E402
 from .mot_janus import mot_forward  # noqa: E402
 
 MASKABLE = ("sdpa", "eager")     # attention implementations that take an arbitrary (L, L_k) mask
@@ -207,8 +207,9 @@ class JanusBackbone(nn.Module):
 
     def forward(self, inputs_embeds: Tensor, attn_mask: Tensor, position_ids: Tensor | None = None,
                 expert_ids: Tensor | None = None, cache: KVCache | None = None,
-                update_cache: bool = True) -> Tensor:
-        """Final-normed hidden states (B, L, D); see :mod:`unildr_lab.backbones.base`.
+                update_cache: bool = True, valid: Tensor | None = None) -> Tensor:
+        """Final-normed hidden states (B, L, D); see :mod:`unildr_lab.backbones.base`. ``valid``
+        is checked and otherwise unused: every row is computed.
 
         With ``cache`` the mask covers ``[cached; new]`` keys; ``update_cache=False`` reads the
         cache and leaves it as it was (the sampler's ODE steps)."""
@@ -217,6 +218,7 @@ class JanusBackbone(nn.Module):
                                        self.max_positions, position_ids, past)
         B, L, _ = inputs_embeds.shape
         expert_ids = check_expert_ids(expert_ids, B, L, self.n_experts)
+        check_valid(valid, B, L)
         x = inputs_embeds.to(self.dtype)
         bias = attention_bias(mask, self.attn_implementation, self.dtype)  # (B, 1, L, past + L)
         layers = cache.layers if cache is not None else []

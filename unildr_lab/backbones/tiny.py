@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .base import KVCache, check_expert_ids, check_inputs
+from .base import KVCache, check_expert_ids, check_inputs, check_valid
 
 
 @dataclass
@@ -115,30 +115,79 @@ class _Permute(torch.autograd.Function):
         return grad[inv], None, None
 
 
+class _Take(torch.autograd.Function):
+    """``x[rows]`` for distinct ``rows`` of x (N, C): (n, C). The gradient puts each row back
+    where it came from, zeros elsewhere (``index_copy``: no accumulation, the rows are distinct)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, rows: Tensor) -> Tensor:
+        ctx.save_for_backward(rows)
+        ctx.n = x.shape[0]
+        return x[rows]
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (rows,) = ctx.saved_tensors
+        return grad.new_zeros(ctx.n, grad.shape[1]).index_copy_(0, rows, grad), None
+
+
+class _Place(torch.autograd.Function):
+    """The inverse of :class:`_Take`: (n, C) rows put at distinct ``rows`` of a zero (N, C)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, rows: Tensor, n: int) -> Tensor:
+        ctx.save_for_backward(rows)
+        return x.new_zeros(n, x.shape[1]).index_copy_(0, rows, x)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (rows,) = ctx.saved_tensors
+        return grad[rows], None, None
+
+
 class Routing:
-    """The tokens of a mixture of transformers grouped by expert, once per forward.
+    """The tokens of a mixture of transformers grouped by expert, once per forward; padding
+    (``valid`` False) left out.
 
     In grouped order the tokens of expert e are one contiguous run of rows, so each expert's
     weights apply to one ``split`` of the residual stream and the results are concatenated:
     the backward of split / cat is a cat / split, and the (un)grouping gather's backward is
     the inverse gather (:class:`_Permute`), never the full-size zero-filled gradient of a
     gather or a scatter. Only attention needs the sequence order: q, k, v are ungrouped
-    before it and its output grouped after it. expert_ids (B, L) -> perm (N,), inv (N,), sizes.
+    before it and its output grouped after it.
+
+    Padding rows (a packed pass's rows are as long as its longest example) are not grouped at
+    all: no projection or MLP runs on them, and in sequence order their q, k, v and outputs are
+    zeros. A padding row reads only itself, so it changes no other row's attention, and nobody
+    reads its output. expert_ids (B, L) -> perm (N,) grouped row -> token, sizes per expert.
     """
 
-    def __init__(self, expert_ids: Tensor, n: int):
+    def __init__(self, expert_ids: Tensor, n: int, valid: Tensor | None = None):
         ids = expert_ids.reshape(-1)
-        self.perm = torch.argsort(ids, stable=True)                  # grouped row -> token
-        self.inv = torch.argsort(self.perm)                          # token -> grouped row
-        self.sizes = torch.bincount(ids, minlength=n).tolist()
+        self.dense = valid is None or bool(valid.all())
+        if self.dense:
+            self.perm = torch.argsort(ids, stable=True)              # grouped row -> token
+            self.inv = torch.argsort(self.perm)                      # token -> grouped row
+            self.sizes = torch.bincount(ids, minlength=n).tolist()
+        else:
+            key = torch.where(valid.reshape(-1), ids, n)             # padding: group n, dropped
+            counts = torch.bincount(key, minlength=n + 1).tolist()
+            self.sizes = counts[:n]
+            self.perm = torch.argsort(key, stable=True)[: sum(self.sizes)]
+        self.rows = len(ids)
 
     def group(self, x: Tensor) -> Tensor:
         """(B, L, C) in sequence order -> (N, C) grouped by expert."""
-        return _Permute.apply(x.reshape(-1, x.shape[-1]), self.perm, self.inv)
+        x = x.reshape(-1, x.shape[-1])
+        if self.dense:
+            return _Permute.apply(x, self.perm, self.inv)
+        return _Take.apply(x, self.perm)
 
     def ungroup(self, x: Tensor, B: int, L: int) -> Tensor:
-        """(N, C) grouped by expert -> (B, L, C) in sequence order."""
-        return _Permute.apply(x, self.inv, self.perm).view(B, L, -1)
+        """(N, C) grouped by expert -> (B, L, C) in sequence order (zeros at padding)."""
+        if self.dense:
+            return _Permute.apply(x, self.inv, self.perm).view(B, L, -1)
+        return _Place.apply(x, self.perm, self.rows).view(B, L, -1)
 
     def apply(self, x: Tensor, fn) -> Tensor:
         """``fn(e, rows)`` on the grouped rows (N, C) of each expert e; (N, C')."""
@@ -154,7 +203,7 @@ class Block(nn.Module):
     def forward(self, x: Tensor, bias: Tensor | None, angles: tuple[Tensor, Tensor],
                 routing: Routing | None, past: tuple[Tensor, Tensor] | None,
                 shape: tuple[int, int]) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        """x (B, L, D), or (B * L, D) grouped by expert with ``routing``; shape = (B, L)."""
+        """x (B, L, D), or (N, D) grouped by expert with ``routing`` (padding left out); shape = (B, L)."""
         (B, L), D = shape, x.shape[-1]
         H = self.cfg.num_heads
         E = self.experts
@@ -221,7 +270,7 @@ class TinyTransformer(nn.Module):
 
     def forward(self, inputs_embeds: Tensor, attn_mask: Tensor, position_ids: Tensor | None = None,
                 expert_ids: Tensor | None = None, cache: KVCache | None = None,
-                update_cache: bool = True) -> Tensor:
+                update_cache: bool = True, valid: Tensor | None = None) -> Tensor:
         past_len = cache.length if cache is not None else 0
         mask, positions = check_inputs(inputs_embeds, attn_mask, self.hidden_size,
                                        self.max_positions, position_ids, past_len)
@@ -230,10 +279,13 @@ class TinyTransformer(nn.Module):
         angles = self.rope_angles(positions)
         bias = attention_bias(mask, x.dtype)
         B, L, _ = x.shape
-        grouped = self.n_experts > 1 and expert_ids is not None
-        routing = Routing(expert_ids, self.n_experts) if grouped else None
+        valid = check_valid(valid, B, L)
+        grouped = (self.n_experts > 1 and expert_ids is not None) or valid is not None
+        if grouped and (self.n_experts == 1 or expert_ids is None):
+            expert_ids = torch.zeros(B, L, dtype=torch.long, device=x.device)    # all on expert 0
+        routing = Routing(expert_ids, self.n_experts, valid) if grouped else None
         if routing is not None:
-            x = routing.group(x)                                             # (B * L, D)
+            x = routing.group(x)                                             # (N, D)
         new_layers = []
         for i, block in enumerate(self.blocks):
             past = cache.layers[i] if cache is not None and cache.layers else None
