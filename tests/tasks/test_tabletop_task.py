@@ -136,10 +136,10 @@ def test_standardised_features_have_unit_variance_and_stay_fixed(task):
     obs = task.observe(scene, 2)
     enc, enc_raw = task.encode(obs), raw.encode(obs)
     pc = task.cloud_encoder
-    if pc.objects:                          # the one-hot colour, then the relations (marker_on, occupied)
+    if pc.objects:     # the one-hot colour, the relations (marker_on, occupied, points), the arrow x, y
         start = 3 * pc.LEVELS + 4
-        code, rel = slice(start, start + pc.n_objects), slice(start + pc.n_objects, None)
-        assert enc_raw.cloud[:, rel].shape[1] == pc.n_objects + 1
+        code, rel = slice(start, start + pc.n_objects), slice(start + pc.n_objects, -2)
+        assert enc_raw.cloud[:, rel].shape[1] == pc.n_objects + 2
         assert set(enc_raw.cloud[:, rel].unique().tolist()) <= {0.0, 1.0}      # raw relations: 0/1
         assert task.standardisers["cloud"].scale[rel].ne(1).any()             # varying: standardised
     else:
@@ -244,7 +244,7 @@ def test_object_tokens_put_each_colours_pad_marker_and_block_where_they_are():
     square, variance side^2 / 12."""
     objects, full = PaletteCloudEncoder(objects=True), PaletteCloudEncoder()
     P, L = len(PALETTE), full.LEVELS
-    assert (objects.n_tokens, objects.width) == (P, 3 * L + 4 + 2 * P + 1) == (6, 26)
+    assert (objects.n_tokens, objects.width) == (P, 3 * L + 4 + 2 * P + 4) == (6, 29)
     env, checked = TabletopEnv(), Counter()
     for family in FAMILIES:
         for seed in range(25):
@@ -285,14 +285,16 @@ def test_object_tokens_put_each_colours_pad_marker_and_block_where_they_are():
 
 
 def test_object_tokens_carry_the_relay_pointer_and_the_occupied_pad(task):
-    """The object tokens' relations, raw (0/1): ``marker_on`` (P columns after the one-hot
-    colour) puts colour c's pad -> the colour of the pad its marker names (the relay pointer;
-    all zero outside relay), and ``occupied`` (the last column) is 1 exactly at the hop's pad
-    colour in every imagined hop keyframe (the subject block is over it; the other blocks rest
-    off the pads at reset)."""
+    """The object tokens' relations, raw: ``marker_on`` (P columns after the one-hot colour)
+    puts colour c's pad -> the colour of the pad its marker names (the relay pointer; all zero
+    outside relay); ``occupied`` is 1 exactly at the hop's pad colour in every imagined hop
+    keyframe (the subject block is over it; the other blocks rest off the pads at reset); and
+    the last three columns say that c's pad carries a marker and where the pad it names lies
+    (that pad's own x, y, whose accuracy the test above bounds)."""
     P, L = len(PALETTE), PaletteCloudEncoder.LEVELS
     on, occ = slice(3 * L + 4 + P, 3 * L + 4 + 2 * P), 3 * L + 4 + 2 * P
-    assert task.cloud_encoder.width == occ + 1
+    points, at_xy = occ + 1, slice(occ + 2, occ + 4)
+    assert task.cloud_encoder.width == occ + 4
     env, n_hops = TabletopEnv(task.sim_config), 0
     for seed in range(50):
         scene = env.reset(seed, "relay")
@@ -302,6 +304,11 @@ def test_object_tokens_carry_the_relay_pointer_and_the_occupied_pad(task):
             if scene.pad_marker[m] >= 0:
                 want[c, int(scene.pad_colour[scene.pad_marker[m]])] = 1
         assert want.sum() > 0 and torch.equal(tok[:, on], want), seed
+        for m, c in enumerate(scene.pad_colour.tolist()):     # the arrow: the named pad's own x, y
+            assert tok[c, points] == float(scene.pad_marker[m] >= 0), seed
+            if scene.pad_marker[m] >= 0:
+                named = int(scene.pad_colour[scene.pad_marker[m]])
+                assert torch.equal(tok[c, at_xy], tok[named, 1:3]), (seed, c)
         pads = sorted(int(c) for c in scene.pad_colour)
         hops = imagined_hops(scene)
         assert len(hops) == scene.hops
@@ -317,7 +324,7 @@ def test_object_tokens_carry_the_relay_pointer_and_the_occupied_pad(task):
     for family in set(FAMILIES) - {"relay"}:
         for seed in range(10):
             tok = task._encode_raw(task.observe(env.reset(seed, family), seed)).cloud
-            assert tok[:, on].abs().sum() == 0, (family, seed)
+            assert tok[:, on].abs().sum() == 0 and tok[:, points:].abs().sum() == 0, (family, seed)
 
 
 def test_action_normalisation_round_trips(task):
@@ -428,7 +435,7 @@ def role_flags(scene) -> torch.Tensor:
 def test_ground_flags_the_tokens_the_instruction_names(task):
     assert task.grounded and task.cfg.cloud_encoder == "palette-objects"
     P = len(PALETTE)
-    assert task.feature_dims["pointcloud"] == task.cloud_encoder.width + 3 == 3 * 3 + 4 + 2 * P + 1 + 3
+    assert task.feature_dims["pointcloud"] == task.cloud_encoder.width + 3 == 3 * 3 + 4 + 2 * P + 4 + 3
     env, n_flags = TabletopEnv(task.sim_config), Counter()
     for family in FAMILIES:
         for seed in range(12):

@@ -142,12 +142,15 @@ class PaletteCloudEncoder:
     the pad that names it: one relay hop is one attention from a position to the token whose
     marker lies there.
 
-    ``objects=True`` (the task's default): one token per palette colour c (P, 3 * 3 + 4 + 2P + 1):
+    ``objects=True`` (the task's default): one token per palette colour c (P, 3 * 3 + 4 + 2P + 4):
     ``[present, x, y]`` of its pad, its marker and its block, the block's mean z and rel xyz,
-    the one-hot colour, then two relations read off the scene: which colours' markers lie on
+    the one-hot colour, then the relations read off the scene: which colours' markers lie on
     c's pad (one-hot, the relay pointer; read off the marker points, so markers of one colour
-    on two pads are each seen on their own pad) and whether a block is over c's pad. One relay hop is
-    then one pointer step, as in pointer-chase, and an imagined hop keyframe names its pad.
+    on two pads are each seen on their own pad), whether a block is over c's pad, and
+    ``[points, x, y]``: whether c's pad carries a marker and where the pad it names lies (the
+    marker read as an arrow to that pad). The first hop from a pad is then a feature of the
+    pad's own token; every further hop is one pointer step (find the token of the pad reached,
+    read its arrow), as in pointer-chase, and an imagined hop keyframe names its pad.
     """
 
     FLAT_Z = 1e-7  # the table and pads are at z = 0 exactly; a block side point lands this low ~1e-6 of times
@@ -166,7 +169,7 @@ class PaletteCloudEncoder:
         self.per_colour, self.objects = per_colour or objects, objects
         self.n_objects = len(PALETTE)
         if objects:
-            self.width = 3 * L + 4 + 2 * self.n_objects + 1
+            self.width = 3 * L + 4 + 2 * self.n_objects + 4
         else:
             self.width = L * 12 + C if per_colour else 12 + C + L - 1
 
@@ -225,9 +228,15 @@ class PaletteCloudEncoder:
             on = inside(xyz[mk, :2]) & has_pad[:, None]                                  # (P pads, N_m)
             marker_on = (on.astype(np.float32) @ np.eye(P, dtype=np.float32)[colour[mk]] > 0)  # (P, P)
             occupied = (inside(block) & has_block[None]).any(1) & has_pad               # (P,)
+            # where each pad's marker points: the pad of the named colour (the mean, should two
+            # markers lie on one pad)
+            named = (marker_on & has_pad[None]).astype(np.float32)                      # (P, P)
+            n_named = named.sum(1, keepdims=True)                                        # (P, 1)
+            points_at = (named @ pad / np.maximum(n_named, 1)).astype(np.float32)        # (P, 2)
             return torch.from_numpy(np.concatenate(
                 (xy, f[:, 2, 4:5], f[:, 2, 9:12], np.eye(P, dtype=np.float32), marker_on.astype(np.float32),
-                 occupied.astype(np.float32)[:, None]), 1))                              # (P, 3L+4+2P+1)
+                 occupied.astype(np.float32)[:, None], (n_named > 0).astype(np.float32), points_at),
+                1))                                                                      # (P, 3L+4+2P+4)
         # colour c's three groups side by side, one identity
         return torch.from_numpy(np.concatenate((feats.reshape(C, L * 12), self.identity[0::L, :C]), 1))
 
