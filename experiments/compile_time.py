@@ -5,7 +5,9 @@
     OMP_NUM_THREADS=1 python experiments/compile_time.py blocks    # whole backbone blocks
 
 ``t.FIELD=V``, ``m.FIELD=V``, ``r.FIELD=V`` change the task config, model preset or train
-preset as for ``step_time.py``.
+preset as for ``step_time.py``. ``--attention explicit`` replaces the backbone's fused
+attention (``scaled_dot_product_attention``) by its formula, ``softmax(q k^T / sqrt(d) + mask) v``,
+in every mode: the compiled backward of the fused kernel is where ``blocks`` fails.
 
 The packed passes change their token counts from batch to batch, so everything is compiled with
 ``dynamic=True``. Times three windows of the same ``--batches`` - 10 pre-made batches (each
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import types
 from pathlib import Path
 
 import torch
@@ -44,16 +47,38 @@ def compiled(model: UniLaDiR, mode: str) -> None:
                 e.norm1.forward = torch.compile(e.norm1.forward, dynamic=True)
 
 
+def explicit_attention(q, k, v, attn_mask=None):
+    """``softmax(q k^T / sqrt(d) + attn_mask) v``: what the fused kernel computes (every row here
+    reads at least itself, so no row's softmax is empty)."""
+    scores = (q @ k.transpose(-1, -2)) * q.shape[-1] ** -0.5
+    if attn_mask is not None:
+        scores = scores + attn_mask
+    return scores.softmax(-1) @ v
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mode", choices=("eager", "parts", "blocks"))
     ap.add_argument("--variant", default="unildr")
     ap.add_argument("--batches", type=int, default=30)
+    ap.add_argument("--attention", choices=("fused", "explicit"), default="fused")
     ap.add_argument("fields", nargs="*", help="t.FIELD=V, m.FIELD=V, r.FIELD=V")
     args = ap.parse_intermixed_args(argv)
     if args.batches < 11:
         ap.error("--batches must be at least 11: the timed windows are the batches after the 10th")
     task_kw, over, train_kw = parse_fields(args.fields)
+    fused = tiny.F
+    if args.attention == "explicit":      # Block.forward reads tiny.F at call time
+        tiny.F = types.SimpleNamespace(scaled_dot_product_attention=explicit_attention,
+                                       silu=torch.nn.functional.silu)
+    try:
+        time_steps(args, task_kw, over, train_kw)
+    finally:
+        tiny.F = fused
+
+
+def time_steps(args, task_kw: dict, over: dict, train_kw: dict) -> None:
+    """Build the model, compile it as ``args.mode`` says, and print the warm-up and the windows."""
     task = get_task("tabletop", **task_kw)
     cfg = runs.model_config(task, args.variant, **over)
     task = task.for_config(cfg)
@@ -84,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
         for b in batches[10:]:
             step(b)
         windows.append((time.perf_counter() - t0) / len(batches[10:]) * 1e3)
-    print(f"{args.mode} {args.variant}, {torch.get_num_threads()} threads: "
+    print(f"{args.mode} {args.variant}, {args.attention} attention, {torch.get_num_threads()} threads: "
           f"first {len(batches)} steps {warm:.1f} s, ms a step " + " / ".join(f"{t:.0f}" for t in windows))
 
 

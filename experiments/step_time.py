@@ -7,18 +7,25 @@ the train preset (only its ``batch_size`` matters here), as for ``curve.py``. Ti
 ``--steps`` optimizer steps on pre-made batches (batch making excluded) after a warm-up of 5, and
 prints the packed tokens of each pass for one batch, so a cheaper preset can be sized before it
 is trained. One process, the current thread count (set ``OMP_NUM_THREADS``).
+
+``--padding`` times the step twice more, alternating windows of ``--steps`` on two models of the
+same weights: as the trainer runs it (packed padding left out of the backbone's projections,
+``valid``) and with the padding computed like any row (the backbone called without ``valid``),
+and prints the median of each and their ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import time
+import types
 from pathlib import Path
 
 import torch
 
-from unildr_lab import packing, runs
+from unildr_lab import mot, packing, runs
 from unildr_lab.model import UniLaDiR
 from unildr_lab.tasks import get_task
 
@@ -31,6 +38,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--task", default="tabletop")
     ap.add_argument("--variant", default="unildr")
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--padding", action="store_true",
+                    help="also compare with the backbone computing the padding rows")
+    ap.add_argument("--windows", type=int, default=5, help="alternating windows of --padding")
     ap.add_argument("fields", nargs="*", help="t.FIELD=V, m.FIELD=V, r.FIELD=V")
     args = ap.parse_args(argv)
     task_kw, over, train_kw = parse_fields(args.fields)
@@ -69,6 +79,37 @@ def main(argv: list[str] | None = None) -> None:
     ms = (time.perf_counter() - t0) / args.steps * 1e3
     print(f"{args.task} {args.variant} {over or 'preset'}: {ms:.0f} ms/step, "
           f"tokens per pass {tokens} (batch {batch_size})")
+    if args.padding:
+        compare_padding(cfg, batches, args.windows)
+
+
+def compare_padding(cfg, batches, windows: int) -> None:
+    """Alternate windows: the trainer's step, then one whose backbone also computes the padding."""
+    def with_padding(model, p):
+        h = model.backbone(p.embeds, p.mask, p.positions, mot.expert_ids(model.cfg, p.experts))
+        return h.reshape(-1, h.shape[-1])
+
+    setups = {}
+    for name in ("padding skipped", "padding computed"):
+        torch.manual_seed(0)
+        model = UniLaDiR(cfg)
+        if name == "padding computed":
+            model._run = types.MethodType(with_padding, model)
+        opt = torch.optim.AdamW(model.parameters(), 1e-3, betas=(0.9, 0.95), foreach=True)
+        setups[name] = (model, opt, [])
+    for _ in range(windows):
+        for model, opt, times in setups.values():
+            t0 = time.perf_counter()
+            for b in batches[5:]:
+                loss = model.loss(b)
+                opt.zero_grad()
+                loss.total.backward()
+                opt.step()
+            times.append((time.perf_counter() - t0) / len(batches[5:]) * 1e3)
+    med = {name: statistics.median(times) for name, (_, _, times) in setups.items()}
+    for name, (_, _, times) in setups.items():
+        print(f"  {name}: ms/step " + " / ".join(f"{t:.0f}" for t in times) + f", median {med[name]:.0f}")
+    print(f"  skipped / computed: {med['padding skipped'] / med['padding computed']:.2f}")
 
 
 if __name__ == "__main__":

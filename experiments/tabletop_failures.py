@@ -8,6 +8,12 @@ holding at the end``; ``released off the goal`` (the block's centre more than ha
 from the goal's in x or y: a goal pad's centre, or the target block's for ``stack``); or
 ``released on the goal, not resting`` (for instance at the wrong height). The held-out scenes
 are those of ``evaluate`` at the same data seed, that family's only.
+
+For ``relay`` it then says, by hop count, where the block ended up along the scene's marker
+chain (the pads ``0 .. 3`` look-ups from the start pad; the goal is the one ``hops`` away):
+released on the pad k look-ups away (``k`` = 0: the start pad), on another pad, off every
+pad, or still held at the end. It shows whether a policy that misses the goal still follows
+the markers part of the way.
 """
 
 from __future__ import annotations
@@ -45,6 +51,25 @@ def outcome(episode) -> str:
     return "released on the goal, not resting"
 
 
+PLACES = ("on 0", "on 1", "on 2", "on 3", "on another pad", "off the pads", "still held")
+
+
+def relay_place(episode) -> str:
+    """Where a relay episode's block ended (recorded), one of PLACES: ``on k`` is the pad k marker
+    look-ups from the start pad (the first pad of that distance, should the chain revisit one)."""
+    s0, s = episode.scenes[0], episode.scenes[-1]
+    if s.held == s.subject:
+        return "still held"
+    chain = [int(s0.start)]
+    for _ in range(3):
+        chain.append(int(s0.pad_marker[chain[-1]]))
+    off = np.abs(s.pad_pos - s.block_pos[s.subject, :2]).max(1)                     # (M,)
+    pad = int(off.argmin())
+    if off[pad] >= HALF:
+        return "off the pads"
+    return f"on {chain.index(pad)}" if pad in chain else "on another pad"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint")
@@ -64,6 +89,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.checkpoint}: {args.n} {args.family} rollouts, data seed {args.data_seed}")
     for name in OUTCOMES:
         print(f"  {name}: {counts[name]}")
+    if args.family == "relay":
+        places = Counter((e.scenes[0].hops, relay_place(e)) for e in res.episodes)
+        print("  where the block ended, by hop count (pads along the marker chain from the start):")
+        for h in sorted({e.scenes[0].hops for e in res.episodes}):
+            print(f"    {h} hop(s): " + ", ".join(f"{p} {places[h, p]}" for p in PLACES))
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -124,6 +125,12 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
     assert len(re.search(r"tokens per pass \[(.*)\]", capsys.readouterr().out).group(1).split(",")) == 1
     step_time.main(["--task", "pointer-chase", "--steps", "1", "m.hidden_size=16", "r.batch_size=4"])
     assert "(batch 4)" in capsys.readouterr().out
+    step_time.main(["--task", "pointer-chase", "--steps", "1", "--padding", "--windows", "2",
+                    "m.hidden_size=16"])
+    out = capsys.readouterr().out
+    for name in ("padding skipped", "padding computed"):     # two windows each, then the ratio
+        assert len(re.search(rf"{name}: ms/step (.*), median", out).group(1).split(" / ")) == 2
+    assert re.search(r"skipped / computed: \d+\.\d\d", out)
     with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V"):
         step_time.main(["x.grid=3"])
 
@@ -149,6 +156,11 @@ def test_tabletop_failures_sorts_every_rollout(tiny_tabletop_runs, capsys):
     assert list(counts) == list(failures.OUTCOMES) and sum(counts.values()) == 3
     with pytest.raises(SystemExit, match="--family must be one of"):
         failures.main([str(tiny_tabletop_runs / "unildr"), "--family", "sort", "--n", "1"])
+    failures.main([str(tiny_tabletop_runs / "unildr"), "--family", "relay", "--n", "4"])
+    rows = re.findall(r"(\d) hop\(s\): (.*)", capsys.readouterr().out)
+    placed = [dict(p.rsplit(" ", 1) for p in row.split(", ")) for _, row in rows]
+    assert all(list(p) == list(failures.PLACES) for p in placed)      # every place, in order
+    assert sum(int(v) for p in placed for v in p.values()) == 4       # each rollout counted once
 
 
 def test_compile_time_times_three_windows_and_names_a_failing_batch(capsys, monkeypatch):
@@ -156,8 +168,17 @@ def test_compile_time_times_three_windows_and_names_a_failing_batch(capsys, monk
     small = ["--batches", "12", "m.hidden_size=16", "m.num_layers=1", "r.batch_size=2"]
     compile_time.main(["eager", *small])
     out = capsys.readouterr().out
-    assert "eager unildr" in out and "first 12 steps" in out
+    assert "eager unildr, fused attention" in out and "first 12 steps" in out
     assert len(out.split("ms a step ")[1].split(" / ")) == 3
+    fused = compile_time.tiny.F
+    compile_time.main(["eager", "--attention", "explicit", *small])
+    assert "eager unildr, explicit attention" in capsys.readouterr().out
+    assert compile_time.tiny.F is fused                         # the backbone's attention restored
+    q, k, v = torch.randn(3, 2, 5, 4, dtype=torch.float64).unbind(0)
+    causal = torch.ones(5, 5, dtype=torch.bool).tril()
+    mask = torch.zeros(5, 5, dtype=torch.float64).masked_fill_(~causal, float("-inf"))
+    torch.testing.assert_close(compile_time.explicit_attention(q, k, v, mask),   # float64 roundoff
+                               torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask))
     calls = []
     real = compile_time.UniLaDiR.loss
 
