@@ -27,7 +27,7 @@ import torch
 from unildr_lab.runs import load_run
 from unildr_lab.tasks.tabletop.config import eval_scene_seed
 from unildr_lab.tasks.tabletop.rollout import rollout
-from unildr_lab.tasks.tabletop.scene import HALF
+from unildr_lab.tasks.tabletop.scene import HALF, PAD_SIZE
 
 OUTCOMES = ("success", "grasped another block", "never grasped the block", "still holding at the end",
             "released off the goal", "released on the goal, not resting")
@@ -65,7 +65,7 @@ def relay_place(episode) -> str:
         chain.append(int(s0.pad_marker[chain[-1]]))
     off = np.abs(s.pad_pos - s.block_pos[s.subject, :2]).max(1)                     # (M,)
     pad = int(off.argmin())
-    if off[pad] >= HALF:
+    if off[pad] > PAD_SIZE / 2:                                 # its centre on no pad
         return "off the pads"
     return f"on {chain.index(pad)}" if pad in chain else "on another pad"
 

@@ -204,6 +204,24 @@ def test_no_temporary_files_are_left_behind(tmp_path):
     assert not [n for n in names if n.startswith(".") or n.endswith(".tmp")]
 
 
+def test_the_optimizer_is_the_multi_tensor_adamw_bit_for_bit(monkeypatch):
+    """The trainer's AdamW runs ``foreach`` (one kernel per update term over all parameters):
+    the same per-element arithmetic as the per-parameter loop, so the weights are the same bits."""
+    made = []
+    real = torch.optim.AdamW
+
+    def spy(*a, **k):
+        made.append(k.get("foreach"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(torch.optim, "AdamW", spy)
+    fast = run(None, weight_decay=0.01)
+    assert made == [True]
+    monkeypatch.setattr(torch.optim, "AdamW", lambda *a, **k: real(*a, **{**k, "foreach": False}))
+    loop = run(None, weight_decay=0.01)
+    assert_same_tensors(fast.state_dict(), loop.state_dict())
+
+
 def test_same_seed_same_weights_other_seed_other_weights():
     a, b, c = run(None, seed=0), run(None, seed=0), run(None, seed=1)
     assert_same_tensors(a.state_dict(), b.state_dict())
