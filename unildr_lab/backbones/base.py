@@ -11,7 +11,8 @@ cache, the mask covers the keys ``[cached; new]``: shape ``(B, L_new, L_past + L
 1 = action); backbones with one expert ignore it. ``valid`` marks the rows whose outputs the
 caller reads (a packed pass's padding is False): a backbone may skip the others, and their
 outputs are then unspecified (``tiny`` leaves them out of every projection and returns zeros
-there; Janus computes them as any row). A padding row must read only itself.
+there; Janus computes them as any row). No valid row may read a padding row: under ``tiny``
+its keys and values are zeros (the packed passes' padding reads only itself and is read by none).
 """
 
 from __future__ import annotations
