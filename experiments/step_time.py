@@ -5,7 +5,8 @@
 ``t.FIELD=V``, ``m.FIELD=V``, ``r.FIELD=V`` set a field of the task config, the model preset or
 the train preset (only its ``batch_size`` matters here), as for ``curve.py``. Times
 ``--steps`` optimizer steps on pre-made batches (batch making excluded) after a warm-up of 5, and
-prints the packed tokens of each pass for one batch, so a cheaper preset can be sized before it
+prints the packed tokens of each pass for one batch and the positions of its packed rows (as long
+as the pass's longest example: the rest is padding), so a cheaper preset can be sized before it
 is trained. One process, the current thread count (set ``OMP_NUM_THREADS``).
 
 ``--padding`` times the step twice more, alternating windows of ``--steps`` on two models of the
@@ -55,32 +56,35 @@ def main(argv: list[str] | None = None) -> None:
     batches = [task.batch(i, batch_size, 0) for i in range(args.steps + 5)]
 
     tokens: list[int] = []
+    rows: list[int] = []                 # the packed rows' positions, padding included
     build = packing.Canvas.build
 
     def counting(self, *a, **k):
         tokens.append(sum(m.shape[0] for m in self.masks))
+        rows.append(self.R * self.L)
         return build(self, *a, **k)
 
     packing.Canvas.build = counting
     model.loss(batches[0])
     packing.Canvas.build = build
 
-    def step(b):
-        loss = model.loss(b)
-        opt.zero_grad()
-        loss.total.backward()
-        opt.step()
-
     for b in batches[:5]:
-        step(b)
+        train_step(model, opt, b)
     t0 = time.perf_counter()
     for b in batches[5:]:
-        step(b)
+        train_step(model, opt, b)
     ms = (time.perf_counter() - t0) / args.steps * 1e3
     print(f"{args.task} {args.variant} {over or 'preset'}: {ms:.0f} ms/step, "
-          f"tokens per pass {tokens} (batch {batch_size})")
+          f"tokens per pass {tokens} in packed rows of {rows} positions (batch {batch_size})")
     if args.padding:
         compare_padding(cfg, batches, args.windows)
+
+
+def train_step(model: UniLaDiR, opt: torch.optim.Optimizer, batch) -> None:
+    loss = model.loss(batch)
+    opt.zero_grad()
+    loss.total.backward()
+    opt.step()
 
 
 def compare_padding(cfg, batches, windows: int) -> None:
@@ -101,10 +105,7 @@ def compare_padding(cfg, batches, windows: int) -> None:
         for model, opt, times in setups.values():
             t0 = time.perf_counter()
             for b in batches[5:]:
-                loss = model.loss(b)
-                opt.zero_grad()
-                loss.total.backward()
-                opt.step()
+                train_step(model, opt, b)
             times.append((time.perf_counter() - t0) / len(batches[5:]) * 1e3)
     med = {name: statistics.median(times) for name, (_, _, times) in setups.items()}
     for name, (_, _, times) in setups.items():

@@ -119,8 +119,10 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
     out = capsys.readouterr().out
     # the time is printed (the regex needs it) but not judged: it is the machine's, and a fast one
     # rounds a step of this tiny model to "0 ms"; timings belong in benchmarks/
-    _, tokens = re.search(r"(\d+) ms/step, tokens per pass \[(.*)\]", out).groups()
+    _, tokens, rows = re.search(r"(\d+) ms/step, tokens per pass \[(.*)\] in packed rows of \[(.*)\]",
+                                out).groups()
     assert len(tokens.split(",")) == 3                          # encoding, continuation, diffusion
+    assert all(int(r) >= int(n) for n, r in zip(tokens.split(","), rows.split(","), strict=True))
     step_time.main(["--task", "pointer-chase", "--variant", "direct", "--steps", "1", "m.hidden_size=16"])
     assert len(re.search(r"tokens per pass \[(.*)\]", capsys.readouterr().out).group(1).split(",")) == 1
     step_time.main(["--task", "pointer-chase", "--steps", "1", "m.hidden_size=16", "r.batch_size=4"])

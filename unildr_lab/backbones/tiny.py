@@ -163,8 +163,9 @@ class Routing:
     """
 
     def __init__(self, expert_ids: Tensor, n: int, valid: Tensor | None = None):
+        """``valid`` (B, L) bool with some False, or None (every row valid: see ``check_valid``)."""
         ids = expert_ids.reshape(-1)
-        self.dense = valid is None or bool(valid.all())
+        self.dense = valid is None                                   # None: no padding
         if self.dense:
             self.perm = torch.argsort(ids, stable=True)              # grouped row -> token
             self.inv = torch.argsort(self.perm)                      # token -> grouped row
