@@ -230,3 +230,26 @@ def test_regression_generators_keep_one_diffusion_draw_of_a_flow_preset():
         cfg = model_config(task, variant)
         assert (cfg.generator, cfg.diffusion_samples) == (variant, 1)
         assert cfg.hidden_size == model_config(task, "unildr").hidden_size
+
+
+def test_a_finished_run_of_another_configuration_is_refused(done, tmp_path):
+    # the runs folder is resumable: a finished run is reused, not retrained. One trained with
+    # another preset (here its saved batch size and width differ) must not be reported as this run
+    import shutil
+
+    from unildr_lab.checkpoint import CheckpointError
+    root, _ = done
+    shutil.copytree(root / "runs", tmp_path / "runs")
+    cfg_path = tmp_path / "runs" / "pointer-chase" / "unildr" / "seed1" / "config.json"
+    saved = json.loads(cfg_path.read_text())
+    saved["train"]["batch_size"] = 8
+    saved["model"]["hidden_size"] = 48
+    cfg_path.write_text(json.dumps(saved))
+    with pytest.raises(CheckpointError, match=r"seed1 holds a finished run of another configuration "
+                       r"\(model\.hidden_size: 48 -> 32; train\.batch_size: 8 -> 4\)"):
+        reproduce(PLAN, tmp_path / "runs", tmp_path / "figures", progress=False)
+    # fields that leave the weights as they are (how often it logged) are not a difference
+    saved["train"]["batch_size"], saved["model"]["hidden_size"] = 4, 32
+    saved["train"]["log_every"] = 1
+    cfg_path.write_text(json.dumps(saved))
+    reproduce(PLAN, tmp_path / "runs", tmp_path / "figures", progress=False)

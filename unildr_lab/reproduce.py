@@ -102,7 +102,9 @@ def _run_job(task: str, run: str, seed: int, folder: str, steps: int | None, eva
     from . import runs
 
     folder_p = Path(folder)
-    if not (folder_p / "metrics.json").exists():
+    if (folder_p / "metrics.json").exists():      # finished: reused, if it is this run
+        runs.check_finished(folder_p, task, run, seed, steps=steps, model_overrides=model_kw, **train_kw)
+    else:                                         # a checkpoint of another run is refused on resume
         runs.train(task, run, seed, folder_p, steps=steps, progress=False,
                    resume=(folder_p / "trainer.json").exists(), model_overrides=model_kw, **train_kw)
     metrics = json.loads((folder_p / "metrics.json").read_text())

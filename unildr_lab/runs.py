@@ -13,14 +13,14 @@ from pathlib import Path
 
 from .backbones import janus_run
 from .backbones.janus_run import backbone_fields
-from .checkpoint import CheckpointError, load_model, write_json
+from .checkpoint import CheckpointError, load_model, read_json, write_json
 from .config import UniLaDiRConfig
 from .distributed import DistributedTrainer, init_distributed
 from .model import UniLaDiR
 from .seeds import held_out_seed
 from .tasks import get_task
 from .tasks.base import ConfiguresForModel, Task
-from .train import TrainConfig, Trainer
+from .train import TrainConfig, Trainer, run_config_diffs
 from .variants import get_variant
 
 
@@ -104,18 +104,12 @@ def train(task_name: str, variant: str, seed: int, out: Path | None, steps: int 
     if not isinstance(task, Task):
         raise TypeError(f"{type(task).__name__} is not a task: see unildr_lab.tasks.base.Task")
     torch.manual_seed(seed)                          # the initial weights depend on the seed
-    cfg = model_config(task, variant, backbone, **{**(model_overrides or {}),
-                                                   **backbone_fields(backbone, janus_path)})
-    if isinstance(task, ConfiguresForModel):   # e.g. tabletop: `direct` reads x at decision time
-        task = task.for_config(cfg)
-    cfg = janus_run.config_for_task(cfg, task)     # on Janus: images as SigLIP tokens of width D
+    task, cfg, tcfg, extra = _plan(task, variant, seed, steps, backbone, janus_path, model_overrides,
+                                   {"progress": progress, **train_overrides})
     model = UniLaDiR(cfg)
     janus_run.prepare(task, model, fresh=not resume)   # on Janus: SigLIP images, Janus's words
-    tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, "progress": progress,
-                          **({"steps": steps} if steps else {}), **train_overrides})
     eval_seed = held_out_seed(seed)                  # never a training seed
     eval_fn = (lambda m: _summary(task.evaluate(m, n=eval_n, data_seed=eval_seed))) if eval_n else None
-    extra = {"task": task.name, "variant": variant, "seed": seed, "task_config": asdict(task.cfg)}
     kw = dict(batch_fn=lambda step: task.batch(step, tcfg.batch_size, seed),
               loss_fn=lambda m, b, step: method_loss(m, b, step, tcfg.steps), out=out,
               eval_fn=eval_fn, on_step=stage_switch(tcfg.steps), on_eval=on_eval)
@@ -182,6 +176,41 @@ def _rank(rank: int, procs: int, port: int, kwargs: dict) -> None:
         import torch.distributed as dist
         if dist.is_initialized():
             dist.destroy_process_group()
+
+
+def _plan(task, variant: str, seed: int, steps: int | None, backbone: str, janus_path: str | None,
+          model_overrides: dict | None, train_overrides: dict):
+    """``(task, model config, TrainConfig, config.json fields beside them)`` of one run; ``task``
+    comes back configured for its model (e.g. tabletop's ``direct`` reads x at decision time)."""
+    cfg = model_config(task, variant, backbone, **{**(model_overrides or {}),
+                                                   **backbone_fields(backbone, janus_path)})
+    if isinstance(task, ConfiguresForModel):
+        task = task.for_config(cfg)
+    cfg = janus_run.config_for_task(cfg, task)     # on Janus: images as SigLIP tokens of width D
+    tcfg = TrainConfig(**{**task.train_preset(), "seed": seed, **({"steps": steps} if steps else {}),
+                          **train_overrides})
+    extra = {"task": task.name, "variant": variant, "seed": seed, "task_config": asdict(task.cfg)}
+    return task, cfg, tcfg, extra
+
+
+def check_finished(folder: Path, task_name: str, variant: str, seed: int, steps: int | None = None,
+                   backbone: str = "tiny", model_overrides: dict | None = None, **train_overrides) -> None:
+    """Refuse a finished run folder that :func:`train` with these arguments would not have written.
+
+    A resumable plan (``reproduce``) reuses what a folder holds instead of training it; a folder
+    left by another preset, task configuration or seed would otherwise be reported as this run.
+    Raises :class:`CheckpointError` naming each differing field."""
+    where = Path(folder) / "config.json"
+    if not where.exists():
+        raise CheckpointError(f"{folder} holds metrics.json but no config.json: not a finished run")
+    saved = read_json(where)
+    _, cfg, tcfg, extra = _plan(get_task(task_name), variant, seed, steps, backbone, None, model_overrides,
+                                train_overrides)
+    diffs = run_config_diffs(saved, {"model": cfg.to_dict(), "train": asdict(tcfg), **extra})
+    if diffs:
+        raise CheckpointError(f"{folder} holds a finished run of another configuration ({'; '.join(diffs)}): "
+                              "its numbers are not this run's; remove the folder to train it afresh, "
+                              "or point --runs at another folder")
 
 
 def _summary(metrics: dict) -> dict:

@@ -55,6 +55,25 @@ NOT_TRAINED = {"janus_path", "ode_steps", "ode_method", "latent_temperature", "a
                "action_temperature"}
 
 
+def run_config_diffs(saved: dict, current: dict) -> list[str]:
+    """``"field: old -> new"`` for each way a run's saved ``config.json`` differs from the run
+    ``current`` describes. Another seed, schedule, batch size, task, variant or trained model
+    field would continue (or have given) a different trajectory; fields that do not change the
+    weights (``NOT_TRAJECTORY``, ``NOT_TRAINED``) are not compared, and only what both record is
+    (a field added since the checkpoint was written is not a difference)."""
+    current = json.loads(json.dumps(current))
+    skip = {"train": NOT_TRAJECTORY, "model": NOT_TRAINED}
+    diffs = []
+    for key in sorted(saved.keys() & current.keys() - {"step"}):
+        old, new = saved[key], current[key]
+        if isinstance(old, dict) and isinstance(new, dict):
+            diffs += [f"{key}.{k}: {old[k]!r} -> {new[k]!r}" for k in sorted(old.keys() & new.keys())
+                      if k not in skip.get(key, ()) and old[k] != new[k]]
+        elif old != new:
+            diffs.append(f"{key}: {old!r} -> {new!r}")
+    return diffs
+
+
 def lr_at(cfg: TrainConfig, step: int) -> float:
     """Linear warm-up to ``lr`` over ``warmup_frac`` of the steps, then cosine to ``min_lr_frac * lr``."""
     warm = int(cfg.warmup_frac * cfg.steps)
@@ -142,21 +161,9 @@ class Trainer:
         return True
 
     def _check_same_run(self, saved: dict) -> None:
-        """Refuse to resume a checkpoint written by another run: another seed, schedule, batch size,
-        task, variant or trained model field would continue a different trajectory and end with
-        weights no uninterrupted run gives. Only what both configs record is compared (a field
-        added since the checkpoint was written is not a difference)."""
+        """Refuse to resume a checkpoint written by another run (see :func:`run_config_diffs`)."""
         model_cfg = self.model.cfg.to_dict() if hasattr(self.model, "cfg") else {}
-        current = json.loads(json.dumps({"model": model_cfg, **self.extra_config}))
-        skip = {"train": NOT_TRAJECTORY, "model": NOT_TRAINED}
-        diffs = []
-        for key in sorted(saved.keys() & current.keys() - {"step"}):
-            old, new = saved[key], current[key]
-            if isinstance(old, dict) and isinstance(new, dict):
-                diffs += [f"{key}.{k}: {old[k]!r} -> {new[k]!r}" for k in sorted(old.keys() & new.keys())
-                          if k not in skip.get(key, ()) and old[k] != new[k]]
-            elif old != new:
-                diffs.append(f"{key}: {old!r} -> {new!r}")
+        diffs = run_config_diffs(saved, {"model": model_cfg, **self.extra_config})
         if diffs:
             raise CheckpointError(f"{self.out} holds a checkpoint of another run ({'; '.join(diffs)}): "
                                   "resuming it would not give this run's result; train into another "

@@ -76,6 +76,25 @@ def test_config_round_trips_and_rejects_bad_values(task):
             Tabletop(**bad)
 
 
+def test_the_hop_count_is_a_task_knob():
+    # relay_hops / relay_pads reach the simulator, so demos, held-out scenes and the chain's
+    # room all follow them; a run's config.json rebuilds the same knob
+    task = Tabletop(**{**TINY_TASK, "relay_hops": 1, "families": ("relay",), "max_steps": (6,),
+                       "demos_per_family": 4})
+    assert task.sim_config.relay_hops == 1 and task.sim_config.relay_pads == 5
+    assert {d.scenes[0].hops for d in task.demos} == {1}
+    env = TabletopEnv(task.sim_config)
+    assert {env.reset(s, "relay").hops for s in task.eval_episodes(12, 0)[0]} == {1}
+    hop, order = task.cfg.hop_modalities, task.cfg.step_order
+    assert task.model_preset()["max_blocks"] == len(hop) + len(order)      # one hop block
+    wide = Tabletop(**{**TINY_TASK, "relay_hops": 5, "relay_pads": 6})
+    assert wide.model_preset()["max_blocks"] == 5 * len(hop) + len(order)
+    assert get_task("tabletop", **asdict(wide.cfg)).sim_config == wide.sim_config
+    for bad in (dict(relay_hops=0), dict(relay_hops=5), dict(relay_pads=7), dict(relay_hops=True)):
+        with pytest.raises(ValueError, match="relay_hops"):
+            TabletopTaskConfig(**bad)
+
+
 def test_demos_per_family_takes_one_count_per_family():
     task = Tabletop(**{**TINY_TASK, "demos_per_family": [1, 2, 3]})
     assert task.cfg.demos_per_family == (1, 2, 3) and task.cfg.demos("relay") == 3

@@ -13,7 +13,7 @@ import numpy as np
 from torch import Tensor
 
 from .scene import FAMILIES
-from .sim import ACTION_DIM
+from .sim import ACTION_DIM, TabletopConfig
 
 TRAIN_STREAM, EVAL_STREAM = 0x7AB1E, 0xE7AB1E      # rng namespaces of training / held-out draws
 EVAL_SCENE_BASE = 10**12                            # reset seeds of held-out scenes start here
@@ -85,6 +85,10 @@ class TabletopTaskConfig:
                        so continuation targets are learnable (docs/tabletop.md).
     action_scale, action_offset:  a_n = (a - offset) / scale, per action dimension.
     max_steps:         rollout step limit per family (same order as ``families``).
+    relay_hops, relay_pads:  the look-up family's knob: hop counts uniform in
+                       ``1..relay_hops`` over scenes of ``relay_pads`` pads (the simulator's
+                       :class:`.sim.TabletopConfig`, whose defaults these are; training demos,
+                       held-out scenes and the chain's ``max_blocks`` all follow them).
     family_weights:    share of each family in a training batch (same order; normalised;
                        default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
                        the others' share: its look-ups are keyed by computed
@@ -116,6 +120,8 @@ class TabletopTaskConfig:
     action_scale: tuple[float, ...] = (0.25, 0.25, 0.1, 1.0, 1.0, 0.5, 0.5)
     action_offset: tuple[float, ...] = (0.5, 0.5, 0.15, 0.0, 0.0, 0.0, 0.5)
     max_steps: tuple[int, ...] = (40, 40, 40)
+    relay_hops: int = 3
+    relay_pads: int = 5
     family_weights: tuple[float, ...] | None = None
 
     def __post_init__(self):
@@ -171,6 +177,10 @@ class TabletopTaskConfig:
                              f"so training scenes never meet held-out ones, got {self.demo_seed}")
         if not 0.0 <= self.demo_noise <= 1.0:
             raise ValueError(f"demo_noise must be in [0, 1], got {self.demo_noise}")
+        if any(isinstance(v, bool) or not isinstance(v, int) for v in (self.relay_hops, self.relay_pads)):
+            raise ValueError(f"relay_hops and relay_pads must be ints, got {self.relay_hops!r}, "
+                             f"{self.relay_pads!r}")
+        TabletopConfig(relay_hops=self.relay_hops, relay_pads=self.relay_pads)   # names a bad pair
         if not self.ratios or min(self.ratios) < 1:
             raise ValueError(f"ratios must be positive ints, got {self.ratios}")
         if self.cloud_encoder not in CLOUD_ENCODERS:
