@@ -95,28 +95,6 @@ def test_the_hop_count_is_a_task_knob():
             TabletopTaskConfig(**bad)
 
 
-def test_hop_roles_split_the_start_flag_by_hop_count():
-    # the trial option: the relay start's role carries its hop count, one flag per count
-    from unildr_lab.tasks.tabletop.families import COLOURS, hop_count
-    task = Tabletop(**TINY_TASK, hop_roles=True)
-    plain = Tabletop(**TINY_TASK)
-    assert task.n_flags == 2 + task.cfg.relay_hops and plain.n_flags == 3
-    assert task.feature_dims["pointcloud"] == plain.feature_dims["pointcloud"] + task.cfg.relay_hops - 1
-    cloud = torch.zeros(len(PALETTE), plain.cloud_encoder.width)
-    blue, red = COLOURS.index("blue"), COLOURS.index("red")
-    for h, word in enumerate(("one hop", "two hops", "three hops"), start=1):
-        text = f"put the red block on the pad {word} from the blue pad"
-        assert hop_count(text) == h
-        flags = task.ground(cloud, text)[:, plain.cloud_encoder.width:]
-        assert flags[red, 0] == 1 and flags.sum() == 2 and flags[blue, 1 + h] == 1
-        assert torch.equal(plain.ground(cloud, text)[:, -1], flags[:, 2:].sum(1))   # the plain start flag
-    pick = "put the red block on the blue pad"
-    assert hop_count(pick) == 0
-    assert torch.equal(task.ground(cloud, pick)[:, -task.n_flags:][:, :3], plain.ground(cloud, pick)[:, -3:])
-    with pytest.raises(ValueError, match="not a tabletop instruction"):
-        hop_count("put the red block on the pad four hopz from the blue pad")
-
-
 def test_demos_per_family_takes_one_count_per_family():
     task = Tabletop(**{**TINY_TASK, "demos_per_family": [1, 2, 3]})
     assert task.cfg.demos_per_family == (1, 2, 3) and task.cfg.demos("relay") == 3

@@ -89,10 +89,6 @@ class TabletopTaskConfig:
                        ``1..relay_hops`` over scenes of ``relay_pads`` pads (the simulator's
                        :class:`.sim.TabletopConfig`, whose defaults these are; training demos,
                        held-out scenes and the chain's ``max_blocks`` all follow them).
-    hop_roles:         ground the relay start with its hop count: the start pad's role flag
-                       becomes one flag per hop count (:meth:`Tabletop.ground`), so that "the
-                       start of a 1-hop relay" is a role as plain as "the goal pad". A trial
-                       (docs/lab-notes.md, ninth pass); off in the shipped toy.
     family_weights:    share of each family in a training batch (same order; normalised;
                        default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
                        the others' share: its look-ups are keyed by computed
@@ -126,7 +122,6 @@ class TabletopTaskConfig:
     max_steps: tuple[int, ...] = (40, 40, 40)
     relay_hops: int = 3
     relay_pads: int = 5
-    hop_roles: bool = False
     family_weights: tuple[float, ...] | None = None
 
     def __post_init__(self):

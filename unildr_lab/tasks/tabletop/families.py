@@ -100,13 +100,6 @@ def roles(text: str) -> tuple[int, int, int]:
     raise ValueError(f"roles: not a tabletop instruction: {text!r}")
 
 
-def hop_count(text: str) -> int:
-    """The relay hop count an instruction names (0 for the other families); refused as by
-    :func:`roles` when the text is not a tabletop instruction."""
-    roles(text)
-    return next((NUMBERS.index(w) + 1 for w in text.split() if w in NUMBERS), 0)
-
-
 def content_words(text: str) -> str:
     """The instruction without its :data:`FUNCTION_WORDS`, e.g. ``"put red two blue"`` for
     ``"put the red block on the pad two hops from the blue pad"``: the verb and the slots,

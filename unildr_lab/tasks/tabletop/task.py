@@ -65,7 +65,7 @@ from .encoders import (
     encode_state,
 )
 from .expert import Demo, imagined_hops, make_demos, pose_actions, pose_targets, run_expert
-from .families import WORDS, content_words, hop_count, roles
+from .families import WORDS, content_words, roles
 from .observe import STATE_DIM, local_cloud, point_cloud, render, robot_state
 from .scene import Scene
 from .sim import ACTION_DIM, TabletopConfig, TabletopEnv
@@ -138,13 +138,8 @@ class Tabletop:
     # --- shapes --------------------------------------------------------------------------
     @property
     def feature_dims(self) -> dict[str, int]:
-        return {"image": self.cfg.image_width, "pointcloud": self.cloud_encoder.width + self.n_flags,
+        return {"image": self.cfg.image_width, "pointcloud": self.cloud_encoder.width + 3 * self.grounded,
                 "state": STATE_DIM}
-
-    @property
-    def n_flags(self) -> int:
-        """Role flags :meth:`ground` appends to each object token (0 when not grounded)."""
-        return (2 + (self.cfg.relay_hops if self.cfg.hop_roles else 1)) * self.grounded
 
     @property
     def grounded(self) -> bool:
@@ -154,8 +149,7 @@ class Tabletop:
     def ground(self, cloud: Tensor, instruction: str) -> Tensor:
         """Object tokens (P, F) -> (P, F + 3): each colour's token gets three flags, whether the
         instruction names that colour's block as the subject, that colour as the goal (pad or
-        block) and that colour's pad as the relay start (:func:`.families.roles`). With
-        ``hop_roles`` the start flag is split into one per hop count (F + 2 + relay_hops).
+        block) and that colour's pad as the relay start (:func:`.families.roles`).
 
         The stand-in for a pretrained VLM's grounding of words in the scene: with it, which
         object "the red block" is costs nothing to learn (learning that from scratch took the
@@ -164,10 +158,10 @@ class Tabletop:
         if not self.grounded:
             return cloud
         if instruction not in self._flags:
-            flags = torch.zeros(cloud.shape[0], self.n_flags)                         # (P, n_flags)
+            flags = torch.zeros(cloud.shape[0], 3)                                     # (P, 3)
             for j, c in enumerate(roles(instruction)):
-                if c >= 0:      # hop_roles: the start flag is one of relay_hops, by hop count
-                    flags[c, j + (hop_count(instruction) - 1 if j == 2 and self.cfg.hop_roles else 0)] = 1.0
+                if c >= 0:
+                    flags[c, j] = 1.0
             self._flags[instruction] = flags
         return torch.cat((cloud, self._flags[instruction]), dim=1)
 
