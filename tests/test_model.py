@@ -766,8 +766,8 @@ def test_diffusion_warmup_trains_without_the_diffusion_loss_for_its_steps(float6
     model = model_for(diffusion_warmup=0.2)
     data = batch((1, 2, 3))
     terms = [runs.method_loss(model, data, step, total_steps=10) for step in range(4)]
-    assert [float(t.diff) for t in terms[:2]] == [0.0, 0.0]
-    assert all(float(t.diff) > 0 for t in terms[2:])
+    assert [float(t.diff.detach()) for t in terms[:2]] == [0.0, 0.0]
+    assert all(float(t.diff.detach()) > 0 for t in terms[2:])
     plain = runs.method_loss(model_for(), data, 0, total_steps=10)
     assert float(plain.diff) > 0
     sep = model_for(diffusion_warmup=0.2, schedule="separate-stage")      # inside its first half:
