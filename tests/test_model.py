@@ -769,9 +769,9 @@ def test_diffusion_warmup_trains_without_the_diffusion_loss_for_its_steps(float6
     assert [float(t.diff.detach()) for t in terms[:2]] == [0.0, 0.0]
     assert all(float(t.diff.detach()) > 0 for t in terms[2:])
     plain = runs.method_loss(model_for(), data, 0, total_steps=10)
-    assert float(plain.diff) > 0
+    assert float(plain.diff.detach()) > 0
     sep = model_for(diffusion_warmup=0.2, schedule="separate-stage")      # inside its first half:
-    sep_diff = [float(runs.method_loss(sep, data, s, total_steps=10).diff) for s in (1, 4, 5)]
+    sep_diff = [float(runs.method_loss(sep, data, s, total_steps=10).diff.detach()) for s in (1, 4, 5)]
     assert sep_diff[:2] == [0.0, 0.0] and sep_diff[2] > 0
     config(diffusion_warmup=0.2, reasoning=False)                           # no diffusion loss anyway
     for bad in (-0.1, True, 1.0, "0.5"):
