@@ -194,3 +194,43 @@ def test_compile_time_times_three_windows_and_names_a_failing_batch(capsys, monk
         compile_time.main(["eager", *small])
     with pytest.raises(SystemExit):
         compile_time.main(["eager", "--batches", "5"])
+
+
+def test_hop_sweep_trains_each_knob_setting_reuses_finished_runs_and_refuses_others(tmp_path, capsys):
+    import json
+
+    from unildr_lab.checkpoint import CheckpointError
+
+    sweep = load_script("hop_sweep")
+    tiny = ["--steps", "2", "--n", "6", "t.demos_per_family=2", "t.max_steps=[6,6,6]", "m.hidden_size=32",
+            "m.num_layers=1", "m.num_heads=2", "m.d_latent=8", "r.batch_size=4"]
+    runs, out_json = tmp_path / "runs", tmp_path / "sweep.json"
+    sweep.main(["--hops", "1", "2", "--seeds", "0", "--runs", str(runs), "--json", str(out_json), *tiny])
+    out = capsys.readouterr().out
+    res = json.loads(out_json.read_text())
+    assert res["trained"] == 4 and res["reused"] == 0
+    assert {(r["policy"], r["relay_hops"]) for r in res["rows"]} == {
+        (p, h) for p in ("unildr", "direct") for h in (1, 2)}
+    for r in res["rows"]:                          # each run was trained and evaluated at its knob
+        saved = json.loads((runs / f"{r['policy']}-h{r['relay_hops']}-s0" / "config.json").read_text())
+        assert saved["task_config"]["relay_hops"] == r["relay_hops"]
+        assert r["n_rollouts"] == 6 and set(r["by_hops"]) <= {str(k) for k in range(1, r["relay_hops"] + 1)}
+    assert sweep.markdown(res) in out and "`relay_hops=2`" in out
+    gap = sweep.gaps(res["rows"], 1)[0]
+    u, d = (next(r for r in res["rows"] if r["policy"] == p and r["relay_hops"] == 1)
+            for p in ("unildr", "direct"))
+    assert gap == 100 * (u["by_task"]["relay"] - d["by_task"]["relay"])
+    # a second call reuses the finished runs without training them again
+    weights = runs / "unildr-h2-s0" / "model.safetensors"
+    before = weights.stat().st_mtime_ns
+    sweep.main(["--hops", "2", "--seeds", "0", "--runs", str(runs), "--json", str(out_json), *tiny])
+    assert json.loads(out_json.read_text())["reused"] == 2 and weights.stat().st_mtime_ns == before
+    # a folder trained at another hop count is not reported as this one
+    (runs / "direct-h3-s0").mkdir()
+    for name in ("config.json", "metrics.json"):
+        (runs / "direct-h3-s0" / name).write_bytes((runs / "direct-h2-s0" / name).read_bytes())
+    with pytest.raises(CheckpointError, match=r"task_config\.relay_hops: 2 -> 3"):
+        sweep.main(["--hops", "3", "--seeds", "0", "--runs", str(runs), *tiny])
+    assert not (runs / "unildr-h3-s0").exists()     # refused before anything was trained
+    with pytest.raises(SystemExit, match="--hops"):
+        sweep.main(["t.relay_hops=2"])

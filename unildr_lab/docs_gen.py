@@ -15,6 +15,8 @@ docs/benchmarks.md ``benchmarks``: the benchmark tables ``figures/benchmarks.jso
 README.md          ``tabletop``: its headline line      ``figures/tabletop.json``
 docs/tabletop.md   ``tabletop``: the VLA toy's status    ``figures/tabletop.json``
                                                         (``experiments/tabletop_table.py``)
+docs/tabletop.md   ``hops``: the gap across the knob    ``figures/hop_sweep.json``
+                                                        (``experiments/hop_sweep.py``)
 =================  ===================================  ========================================
 
 The headline table compares the method with every other variant of each analysis of the
@@ -40,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS_JSON = Path("figures/results.json")
 BENCHMARKS_JSON = Path("figures/benchmarks.json")
 TABLETOP_JSON = Path("figures/tabletop.json")
+HOP_SWEEP_JSON = Path("figures/hop_sweep.json")
 
 
 # --- markers ----------------------------------------------------------------------------------
@@ -151,6 +154,13 @@ def tabletop_headline(stored: dict) -> str:
     return script.headline(stored) + "\n"
 
 
+def hop_sweep_table(stored: dict) -> str:
+    """``experiments/hop_sweep.py``'s ``markdown()`` of a stored ``hop_sweep.json``."""
+    text = _script(ROOT / "experiments" / "hop_sweep.py", "_unildr_hop_sweep").markdown(stored)
+    return (text + f"\n\nFrom `{HOP_SWEEP_JSON}`, written by `{stored['command']}` at commit "
+            f"`{stored['commit']}`.\n")
+
+
 # --- the files --------------------------------------------------------------------------------
 
 def _rel_links(body: str, depth: int) -> str:
@@ -171,6 +181,10 @@ def targets(root: Path = ROOT) -> dict[Path, dict[str, str]]:
         stored = json.loads(tabletop.read_text())
         out[root / "docs" / "tabletop.md"] = {"tabletop": tabletop_tables(stored)}
         out.setdefault(root / "README.md", {})["tabletop"] = tabletop_headline(stored)
+    sweep = root / HOP_SWEEP_JSON
+    if sweep.exists():
+        table = hop_sweep_table(json.loads(sweep.read_text()))
+        out.setdefault(root / "docs" / "tabletop.md", {})["hops"] = table
     bench = root / BENCHMARKS_JSON
     if bench.exists():
         out[root / "docs" / "benchmarks.md"] = {"benchmarks": benchmark_tables(json.loads(bench.read_text()))}

@@ -194,18 +194,20 @@ def _plan(task, variant: str, seed: int, steps: int | None, backbone: str, janus
 
 
 def check_finished(folder: Path, task_name: str, variant: str, seed: int, steps: int | None = None,
-                   backbone: str = "tiny", model_overrides: dict | None = None, **train_overrides) -> None:
+                   backbone: str = "tiny", model_overrides: dict | None = None, task=None,
+                   **train_overrides) -> None:
     """Refuse a finished run folder that :func:`train` with these arguments would not have written.
 
     A resumable plan (``reproduce``) reuses what a folder holds instead of training it; a folder
     left by another preset, task configuration or seed would otherwise be reported as this run.
-    Raises :class:`CheckpointError` naming each differing field."""
+    ``task`` is the task object :func:`train` would be given (default: the task's own
+    configuration). Raises :class:`CheckpointError` naming each differing field."""
     where = Path(folder) / "config.json"
     if not where.exists():
         raise CheckpointError(f"{folder} holds metrics.json but no config.json: not a finished run")
     saved = read_json(where)
-    _, cfg, tcfg, extra = _plan(get_task(task_name), variant, seed, steps, backbone, None, model_overrides,
-                                train_overrides)
+    _, cfg, tcfg, extra = _plan(task or get_task(task_name), variant, seed, steps, backbone, None,
+                                model_overrides, train_overrides)
     diffs = run_config_diffs(saved, {"model": cfg.to_dict(), "train": asdict(tcfg), **extra})
     if diffs:
         raise CheckpointError(f"{folder} holds a finished run of another configuration ({'; '.join(diffs)}): "

@@ -20,6 +20,7 @@ from unildr_lab.tasks.tabletop import (
     FrozenImageEncoder,
     PaletteCloudEncoder,
     Tabletop,
+    TabletopConfig,
     TabletopEnv,
     TabletopTaskConfig,
     control_rate,
@@ -93,6 +94,27 @@ def test_the_hop_count_is_a_task_knob():
     for bad in (dict(relay_hops=0), dict(relay_hops=5), dict(relay_pads=7), dict(relay_hops=True)):
         with pytest.raises(ValueError, match="relay_hops"):
             TabletopTaskConfig(**bad)
+
+
+def test_the_hop_mix_is_a_task_knob():
+    # relay_hop_weights sets each hop count's share of the relay scenes, training and held-out
+    # alike (None: uniform)
+    env = TabletopEnv()
+    hops = [env.reset(s, "relay").hops for s in range(600)]
+    assert 150 < hops.count(1) < 250 and 150 < hops.count(3) < 250          # about a third each
+    only_two = TabletopEnv(TabletopConfig(relay_hop_weights=(0, 1, 0)))
+    assert {only_two.reset(s, "relay").hops for s in range(50)} == {2}
+    skewed = TabletopEnv(TabletopConfig(relay_hop_weights=(6, 2, 1)))
+    drawn = [skewed.reset(s, "relay").hops for s in range(900)]
+    assert abs(drawn.count(1) / 900 - 6 / 9) < 0.06 and abs(drawn.count(3) / 900 - 1 / 9) < 0.04
+    task = Tabletop(**{**TINY_TASK, "relay_hop_weights": [0, 0, 1], "families": ("relay",),
+                       "max_steps": (6,), "demos_per_family": 3})
+    assert task.cfg.relay_hop_weights == (0.0, 0.0, 1.0) and task.sim_config.relay_hop_weights == (0, 0, 1)
+    assert {d.scenes[0].hops for d in task.demos} == {3}
+    assert get_task("tabletop", **asdict(task.cfg)).sim_config == task.sim_config
+    for bad in ((1, 1), (1, -1, 1), (0, 0, 0), (1, float("nan"), 1)):
+        with pytest.raises(ValueError, match="relay_hop_weights"):
+            TabletopTaskConfig(relay_hop_weights=bad)
 
 
 def test_demos_per_family_takes_one_count_per_family():

@@ -89,6 +89,8 @@ class TabletopTaskConfig:
                        ``1..relay_hops`` over scenes of ``relay_pads`` pads (the simulator's
                        :class:`.sim.TabletopConfig`, whose defaults these are; training demos,
                        held-out scenes and the chain's ``max_blocks`` all follow them).
+    relay_hop_weights: the share of each hop count 1..``relay_hops`` among relay scenes, training
+                       and held-out alike (normalised; default None: uniform).
     family_weights:    share of each family in a training batch (same order; normalised;
                        default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
                        the others' share: its look-ups are keyed by computed
@@ -122,6 +124,7 @@ class TabletopTaskConfig:
     max_steps: tuple[int, ...] = (40, 40, 40)
     relay_hops: int = 3
     relay_pads: int = 5
+    relay_hop_weights: tuple[float, ...] | None = None
     family_weights: tuple[float, ...] | None = None
 
     def __post_init__(self):
@@ -180,6 +183,10 @@ class TabletopTaskConfig:
         if any(isinstance(v, bool) or not isinstance(v, int) for v in (self.relay_hops, self.relay_pads)):
             raise ValueError(f"relay_hops and relay_pads must be ints, got {self.relay_hops!r}, "
                              f"{self.relay_pads!r}")
+        if self.relay_hop_weights is not None:
+            self.relay_hop_weights = TabletopConfig(
+                relay_hops=self.relay_hops, relay_pads=self.relay_pads,
+                relay_hop_weights=self.relay_hop_weights).relay_hop_weights    # names a bad one
         TabletopConfig(relay_hops=self.relay_hops, relay_pads=self.relay_pads)   # names a bad pair
         if not self.ratios or min(self.ratios) < 1:
             raise ValueError(f"ratios must be positive ints, got {self.ratios}")

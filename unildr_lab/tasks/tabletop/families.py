@@ -174,12 +174,14 @@ def _sample_points(rng, n, existing, min_dist, tries=200):
     return np.array(out).reshape(-1, 2)
 
 
-def sample_scene(rng: np.random.Generator, family: str, max_hops: int = 3, relay_pads: int = 5) -> Scene:
+def sample_scene(rng: np.random.Generator, family: str, max_hops: int = 3, relay_pads: int = 5,
+                 hop_weights: tuple[float, ...] | None = None) -> Scene:
     """A random initial scene of ``family``: no block starts on a pad or on another block.
 
     Block colours are distinct, pad colours are distinct. The gripper starts open, high
     above the table (z in [0.2, 0.3]) with a small random yaw. ``relay`` scenes have
-    ``relay_pads`` pads, 1-2 blocks and a hop count uniform in ``1..max_hops``; the markers
+    ``relay_pads`` pads, 1-2 blocks and a hop count in ``1..max_hops`` (uniform, or drawn with
+    ``hop_weights``, one per hop count; uniform draws the stream it always did); the markers
     along the chain from the start visit ``hops + 1`` distinct pads, every other marker names a
     random other pad (no cycle, so the goal cannot be read off as "the pad whose marker names
     the start", a single look-up backwards).
@@ -220,7 +222,10 @@ def sample_scene(rng: np.random.Generator, family: str, max_hops: int = 3, relay
         elif family == "sort":
             subject = target = -1
         elif family == "relay":
-            hops = int(rng.integers(1, max_hops + 1))
+            if hop_weights is None:
+                hops = int(rng.integers(1, max_hops + 1))
+            else:
+                hops = 1 + int(rng.choice(max_hops, p=np.asarray(hop_weights) / np.sum(hop_weights)))
             path = rng.permutation(relay_pads)[: hops + 1]      # start, hop 1, ..., target
             marker = np.array([int(rng.choice([q for q in range(relay_pads) if q != p]))
                                for p in range(relay_pads)], dtype=np.int64)   # any other pad

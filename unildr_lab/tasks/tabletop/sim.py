@@ -75,7 +75,8 @@ class TabletopConfig:
                    of the table: a pick-and-place takes about twenty steps, so an episode is
                    a few reasoning updates long and a rollout batch is quick.
     max_yaw_step:  largest yaw change per step (radians).
-    relay_hops:    ``relay`` hop counts are drawn uniformly from ``1..relay_hops``.
+    relay_hops:    ``relay`` hop counts are drawn from ``1..relay_hops``: uniformly, or with
+                   ``relay_hop_weights`` (one weight per hop count, normalised).
     relay_pads:    pads of a ``relay`` scene (> relay_hops: every hop reaches a new pad; 5 for
                    3 hops, so the look-ups cannot be cut short, :func:`.families.sample_scene`).
     """
@@ -84,11 +85,17 @@ class TabletopConfig:
     max_yaw_step: float = 0.3
     relay_hops: int = 3
     relay_pads: int = 5
+    relay_hop_weights: tuple[float, ...] | None = None
 
     def __post_init__(self):
         if not 1 <= self.relay_hops < self.relay_pads <= 6 or self.relay_hops > 5:
             raise ValueError(f"need 1 <= relay_hops < relay_pads <= 6 and relay_hops <= 5, got "
                              f"relay_hops={self.relay_hops}, relay_pads={self.relay_pads}")
+        if self.relay_hop_weights is not None:
+            w = self.relay_hop_weights = tuple(float(x) for x in self.relay_hop_weights)
+            if len(w) != self.relay_hops or min(w) < 0 or sum(w) <= 0 or not all(map(math.isfinite, w)):
+                raise ValueError(f"relay_hop_weights needs one finite non-negative weight per hop count "
+                                 f"1..{self.relay_hops}, not all zero, got {self.relay_hop_weights}")
         if not 0.0 < self.max_step <= 0.25:
             raise ValueError(f"max_step must be in (0, 0.25], got {self.max_step}")
         if not 0.0 < self.max_yaw_step <= math.pi:
@@ -263,7 +270,8 @@ class TabletopEnv:
         if family not in FAMILIES:
             raise ValueError(f"unknown family {family!r}; allowed: {FAMILIES}")
         rng = np.random.default_rng([int(seed), FAMILIES.index(family)])
-        self._scene = sample_scene(rng, family, self.config.relay_hops, self.config.relay_pads)
+        self._scene = sample_scene(rng, family, self.config.relay_hops, self.config.relay_pads,
+                                   self.config.relay_hop_weights)
         return self._scene.copy()
 
     def set_scene(self, scene: Scene) -> Scene:

@@ -101,7 +101,8 @@ class Tabletop:
                                                      objects=c.cloud_encoder == "palette-objects")
         else:
             self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
-        self.sim_config = TabletopConfig(relay_hops=c.relay_hops, relay_pads=c.relay_pads)
+        self.sim_config = TabletopConfig(relay_hops=c.relay_hops, relay_pads=c.relay_pads,
+                                         relay_hop_weights=c.relay_hop_weights)
         self._scale = torch.tensor(c.action_scale)                        # (7,)
         self._offset = torch.tensor(c.action_offset)                      # (7,)
         self._data: TrainingData | None = None                            # made lazily: demos
@@ -109,7 +110,8 @@ class Tabletop:
         self._flags: dict[str, Tensor] = {}
         self.standardisers: dict[str, Standardiser] | None = None
         key = (c.families, c.image_size, c.patch, c.image_width, c.cloud_points, c.cloud_grid,
-               c.cloud_encoder, c.cloud_width, c.encoder_seed, c.relay_hops, c.relay_pads)
+               c.cloud_encoder, c.cloud_width, c.encoder_seed, c.relay_hops, c.relay_pads,
+               c.relay_hop_weights)
         self._data_key = (*key, c.standardise, c.demos_per_family, c.demo_seed, c.demo_noise,
                           c.hop_view)
         if c.standardise:
