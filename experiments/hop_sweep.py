@@ -91,8 +91,7 @@ def markdown(stored: dict) -> str:
     seeds = sorted({r["train_seed"] for r in rows})
     out = [f"Training seeds {seeds}; {rows[0]['n_rollouts']} held-out rollouts per run (evaluation "
            f"seed {stored['held_out_seed']} + training seed); mean ± std over the seeds.", "",
-           "| `relay_hops` | policy | success | relay | relay by hops | train seconds |",
-           "|---|---|---|---|---|---|"]
+           "| `relay_hops` | policy | success | relay | relay by hops |", "|---|---|---|---|---|"]
     for h in knob:
         for policy in POLICIES:
             sel = [r for r in rows if r["relay_hops"] == h and r["policy"] == policy]
@@ -100,8 +99,7 @@ def markdown(stored: dict) -> str:
                 continue
             by_h = " / ".join(_ms([r["by_hops"].get(str(k), np.nan) for r in sel]) for k in range(1, h + 1))
             out.append(f"| {h} | {policy} | {_ms([r['success'] for r in sel])} | "
-                       f"{_ms([r['by_task']['relay'] for r in sel])} | {by_h} | "
-                       f"{_ms([r['train_seconds'] for r in sel], digits=0)} |")
+                       f"{_ms([r['by_task']['relay'] for r in sel])} | {by_h} |")
     lines = []
     for h in knob:
         g = gaps(rows, h)
