@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -143,12 +142,9 @@ def main(argv: list[str] | None = None) -> None:
         rows = [_run(job) for job in eval_jobs]
     for row, (_, h, _) in zip(rows, plan, strict=True):
         row["relay_hops"] = h
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
-    stored = {"rows": rows, "held_out_seed": HELD_OUT_SEED, "n": args.n, "commit": commit,
+    from unildr_lab.reproduce import commit    # short hash, -dirty for uncommitted changes
+
+    stored = {"rows": rows, "held_out_seed": HELD_OUT_SEED, "n": args.n, "commit": commit(),
               "trained": len(todo), "reused": len(plan) - len(todo),
               "wall_seconds": time.perf_counter() - t0,
               "command": "python experiments/hop_sweep.py " + " ".join(argv or [])}

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -188,12 +187,9 @@ def main(argv: list[str] | None = None) -> None:
         rows = [_run(job) for job in jobs]
     rates = _rates([("unildr", args.unildr[0]), ("direct", args.direct[0])], args.rate_repeats,
                    args.rate_decisions) if args.rate_repeats else {}
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
-    stored = {"rows": rows, "decisions_per_second": rates, "n": args.n, "commit": commit,
+    from unildr_lab.reproduce import commit    # short hash, -dirty for uncommitted changes
+
+    stored = {"rows": rows, "decisions_per_second": rates, "n": args.n, "commit": commit(),
               "wall_seconds": time.perf_counter() - t0,
               "command": "python experiments/tabletop_table.py " + " ".join(argv or [])}
     print(markdown(stored))
