@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
         rows = [_run(job) for job in eval_jobs]
     for row, (_, h, _) in zip(rows, plan, strict=True):
         row["relay_hops"] = h
-    from unildr_lab.reproduce import commit    # short hash, -dirty for uncommitted changes
+    from unildr_lab.reproduce import commit  # short hash, -dirty for uncommitted changes
 
     stored = {"rows": rows, "held_out_seed": HELD_OUT_SEED, "n": args.n, "commit": commit(),
               "trained": len(todo), "reused": len(plan) - len(todo),

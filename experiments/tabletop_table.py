@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> None:
         rows = [_run(job) for job in jobs]
     rates = _rates([("unildr", args.unildr[0]), ("direct", args.direct[0])], args.rate_repeats,
                    args.rate_decisions) if args.rate_repeats else {}
-    from unildr_lab.reproduce import commit    # short hash, -dirty for uncommitted changes
+    from unildr_lab.reproduce import commit  # short hash, -dirty for uncommitted changes
 
     stored = {"rows": rows, "decisions_per_second": rates, "n": args.n, "commit": commit(),
               "wall_seconds": time.perf_counter() - t0,
