@@ -13,6 +13,10 @@ is trained. One process, the current thread count (set ``OMP_NUM_THREADS``).
 same weights: as the trainer runs it (packed padding left out of the backbone's projections,
 ``valid``) and with the padding computed like any row (the backbone called without ``valid``),
 and prints the median of each and their ratio.
+
+``--passes`` does the same for passes 2 and 3: in one backbone call that holds x once, as the
+trainer runs them (:meth:`UniLaDiR._continuation_and_diffusion`), or in two calls, one per pass,
+each with its own copy of x (the same losses and gradients, ``tests/test_model.py``).
 """
 
 from __future__ import annotations
@@ -41,7 +45,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--padding", action="store_true",
                     help="also compare with the backbone computing the padding rows")
-    ap.add_argument("--windows", type=int, default=5, help="alternating windows of --padding")
+    ap.add_argument("--passes", action="store_true",
+                    help="also compare with passes 2 and 3 in two backbone calls")
+    ap.add_argument("--windows", type=int, default=5, help="alternating windows of --padding / --passes")
     ap.add_argument("fields", nargs="*", help="t.FIELD=V, m.FIELD=V, r.FIELD=V")
     args = ap.parse_args(argv)
     task_kw, over, train_kw = parse_fields(args.fields)
@@ -77,7 +83,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.task} {args.variant} {over or 'preset'}: {ms:.0f} ms/step, "
           f"tokens per pass {tokens} in packed rows of {rows} positions (batch {batch_size})")
     if args.padding:
-        compare_padding(cfg, batches, args.windows)
+        compare(cfg, batches, args.windows, {"padding skipped": None, "padding computed": with_padding})
+    if args.passes:
+        compare(cfg, batches, args.windows, {"x shared": None, "one call per pass": two_calls})
 
 
 def train_step(model: UniLaDiR, opt: torch.optim.Optimizer, batch) -> None:
@@ -87,30 +95,43 @@ def train_step(model: UniLaDiR, opt: torch.optim.Optimizer, batch) -> None:
     opt.step()
 
 
-def compare_padding(cfg, batches, windows: int) -> None:
-    """Alternate windows: the trainer's step, then one whose backbone also computes the padding."""
-    def with_padding(model, p):
-        h = model.backbone(p.embeds, p.mask, p.positions, mot.expert_ids(model.cfg, p.experts))
+def with_padding(model: UniLaDiR) -> None:
+    """The backbone called without ``valid``: the padding rows computed like any row."""
+    def run(self, p):
+        h = self.backbone(p.embeds, p.mask, p.positions, mot.expert_ids(self.cfg, p.experts))
         return h.reshape(-1, h.shape[-1])
+    model._run = types.MethodType(run, model)
 
-    setups = {}
-    for name in ("padding skipped", "padding computed"):
+
+def two_calls(model: UniLaDiR) -> None:
+    """Passes 2 and 3 in a backbone call each, each with its own copy of x."""
+    def run(self, examples, z_star, targets, xs):
+        return (*self._continuation(examples, z_star, xs), self._diffusion(examples, targets, xs))
+    model._continuation_and_diffusion = types.MethodType(run, model)
+
+
+def compare(cfg, batches, windows: int, setups: dict) -> None:
+    """Alternate windows of the trainer's step on models of the same weights, each changed by
+    its setup function (None: as the trainer runs); print each one's median and the ratio."""
+    runs_ = {}
+    for name, change in setups.items():
         torch.manual_seed(0)
         model = UniLaDiR(cfg)
-        if name == "padding computed":
-            model._run = types.MethodType(with_padding, model)
+        if change is not None:
+            change(model)
         opt = torch.optim.AdamW(model.parameters(), 1e-3, betas=(0.9, 0.95), foreach=True)
-        setups[name] = (model, opt, [])
+        runs_[name] = (model, opt, [])
     for _ in range(windows):
-        for model, opt, times in setups.values():
+        for model, opt, times in runs_.values():
             t0 = time.perf_counter()
             for b in batches[5:]:
                 train_step(model, opt, b)
             times.append((time.perf_counter() - t0) / len(batches[5:]) * 1e3)
-    med = {name: statistics.median(times) for name, (_, _, times) in setups.items()}
-    for name, (_, _, times) in setups.items():
+    med = {name: statistics.median(times) for name, (_, _, times) in runs_.items()}
+    for name, (_, _, times) in runs_.items():
         print(f"  {name}: ms/step " + " / ".join(f"{t:.0f}" for t in times) + f", median {med[name]:.0f}")
-    print(f"  skipped / computed: {med['padding skipped'] / med['padding computed']:.2f}")
+    first, second = list(med)
+    print(f"  {first} / {second}: {med[first] / med[second]:.2f}")
 
 
 if __name__ == "__main__":

@@ -121,18 +121,19 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
     # rounds a step of this tiny model to "0 ms"; timings belong in benchmarks/
     _, tokens, rows = re.search(r"(\d+) ms/step, tokens per pass \[(.*)\] in packed rows of \[(.*)\]",
                                 out).groups()
-    assert len(tokens.split(",")) == 3                          # encoding, continuation, diffusion
+    assert len(tokens.split(",")) == 2                          # encoding; continuation + diffusion
     assert all(int(r) >= int(n) for n, r in zip(tokens.split(","), rows.split(","), strict=True))
     step_time.main(["--task", "pointer-chase", "--variant", "direct", "--steps", "1", "m.hidden_size=16"])
     assert len(re.search(r"tokens per pass \[(.*)\]", capsys.readouterr().out).group(1).split(",")) == 1
     step_time.main(["--task", "pointer-chase", "--steps", "1", "m.hidden_size=16", "r.batch_size=4"])
     assert "(batch 4)" in capsys.readouterr().out
-    step_time.main(["--task", "pointer-chase", "--steps", "1", "--padding", "--windows", "2",
+    step_time.main(["--task", "pointer-chase", "--steps", "1", "--padding", "--passes", "--windows", "2",
                     "m.hidden_size=16"])
     out = capsys.readouterr().out
-    for name in ("padding skipped", "padding computed"):     # two windows each, then the ratio
+    for name in ("padding skipped", "padding computed", "x shared", "one call per pass"):
         assert len(re.search(rf"{name}: ms/step (.*), median", out).group(1).split(" / ")) == 2
-    assert re.search(r"skipped / computed: \d+\.\d\d", out)
+    assert re.search(r"padding skipped / padding computed: \d+\.\d\d", out)   # two windows each,
+    assert re.search(r"x shared / one call per pass: \d+\.\d\d", out)         # then the ratio
     with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V"):
         step_time.main(["x.grid=3"])
 

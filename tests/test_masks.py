@@ -424,3 +424,49 @@ def test_segment_validation():
         M.Segment("thought", 0, 2)
     with pytest.raises(ValueError, match="start < stop"):
         M.Segment("input", 2, 2)
+
+
+@settings(max_examples=100, deadline=None)
+@given(stream_args(lambda K: max(K - 1, 0)), st.integers(1, 3), st.booleans())
+def test_two_passes_share_one_input(args, samples, recon):
+    """``packing.share_input``: one layout ``[first; second without x]`` in which each pass's
+    tokens read exactly what they read in their own layout (the second's read the first's x
+    where they read their own), no token reads the other pass, and positions are kept."""
+    from unildr_lab.packing import share_input
+
+    x_len, Q, K, tl, tt, y_len, y_text = args
+    first = (M.reconstruction_mask(x_len, Q, K, [*tl, 1][:K], [*tt, False][:K], y_len, y_text) if recon
+             else M.continuation_mask(*args))
+    second = M.diffusion_mask(x_len, Q, K, samples)
+    mask, segs1, segs2, pos = share_input(first, second)
+    n1, n2 = first[0].shape[0], second[0].shape[0]
+    L = n1 + n2 - x_len
+    assert mask.shape == (L, L)
+    assert torch.equal(mask[:n1, :n1], first[0])
+    of_second = [*range(x_len), *range(n1, L)]               # the second pass's tokens, in order
+    assert torch.equal(mask[of_second][:, of_second], second[0])
+    assert not mask[:n1, n1:].any() and not mask[n1:, x_len:n1].any()
+    assert as_tuples(segs1) == as_tuples(first[1])
+    assert as_tuples(segs2) == [(k, a + n1 - x_len, b + n1 - x_len, s, t)
+                                for k, a, b, s, t in as_tuples(second[1])[1:]]
+    assert segs2 == () or (segs2[0].start == n1 and segs2[-1].stop == L)
+    assert torch.equal(pos, torch.cat((M.inference_positions(first[1]),
+                                       M.inference_positions(second[1])[x_len:])))
+
+
+def test_sharing_an_input_needs_the_same_x_read_alone():
+    from unildr_lab.packing import share_input
+
+    cont = M.continuation_mask(3, 1, 2, [2], [False], 2, False)
+    with pytest.raises(ValueError, match="same input segment"):
+        share_input(cont, M.diffusion_mask(4, 1, 2))
+    with pytest.raises(ValueError, match="same input segment"):
+        share_input(M.latent_encoding_mask([3], 1), M.diffusion_mask(3, 1, 2))
+    reads_on = (cont[0].clone(), cont[1])
+    reads_on[0][1, 4] = True                                  # x row 1 reads a later token
+    with pytest.raises(ValueError, match="x to read x alone"):
+        share_input(reads_on, M.diffusion_mask(3, 1, 2))
+    bidirectional = (cont[0].clone(), cont[1])
+    bidirectional[0][0, 2] = True                             # x no longer causal here only
+    with pytest.raises(ValueError, match="the same way"):
+        share_input(bidirectional, M.diffusion_mask(3, 1, 2))

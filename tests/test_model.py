@@ -259,6 +259,44 @@ def test_sharing_rows_changes_no_loss_term(monkeypatch, output, float64):
         torch.testing.assert_close(g_packed[n], g_alone[n], rtol=RTOL_F64, atol=ATOL_F64, msg=n)
 
 
+@pytest.mark.parametrize("kw", [
+    {},                                                           # text answers
+    dict(output="action", mot=True, action_horizon=3, diffusion_samples=2),   # MoT, two draws
+    dict(encoding="separate", latent_target="recon"),
+    dict(target_refresh=5),                                       # pass 3 reads the snapshot
+])
+def test_passes_two_and_three_in_one_call_equal_one_call_each(kw, float64):
+    """The trainer runs passes 2 and 3 in one backbone call that holds x once
+    (``_continuation_and_diffusion``); every loss term and gradient equals that of one call per
+    pass with the same draws (float64: ATOL_F64 / RTOL_F64), and one call is made, not two."""
+    out = {"output": "action", "horizon": 3} if kw.get("output") == "action" else {}
+    data = batch((0, 1, 2, 3, 4, 1), seed=4, **out)
+
+    def run(one_call: bool):
+        model = model_for(seed=3, **kw)
+        if kw.get("target_refresh"):
+            model.fix_encoder()
+        calls = []
+        backbone_forward = model.backbone.forward
+        model.backbone.forward = lambda *a, **k: calls.append(1) or backbone_forward(*a, **k)
+        if not one_call:
+            model._continuation_and_diffusion = lambda ex, z, targets, xs: (
+                *model._continuation(ex, z, xs), model._diffusion(ex, targets, xs))
+        torch.manual_seed(9)
+        terms = model.loss(data)
+        terms.total.backward()
+        return terms, {n: p.grad for n, p in model.named_parameters() if p.grad is not None}, len(calls)
+
+    (one, g_one, n_one), (two, g_two, n_two) = run(True), run(False)
+    assert n_two == n_one + 1
+    assert float(one.diff.detach()) > 0 and float(one.cont.detach()) > 0
+    for key in ("cont", "out", "stop", "diff", "total"):
+        torch.testing.assert_close(getattr(one, key), getattr(two, key), rtol=RTOL_F64, atol=0, msg=key)
+    assert g_one.keys() == g_two.keys()
+    for n in g_two:
+        torch.testing.assert_close(g_one[n], g_two[n], rtol=RTOL_F64, atol=ATOL_F64, msg=n)
+
+
 def test_first_fit_packs_longest_first_without_overflow():
     from unildr_lab.packing import first_fit
 

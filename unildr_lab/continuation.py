@@ -5,7 +5,8 @@ thought blocks the encoder made, the *target streams* that predict the teacher s
 blocks before them (``latent_target``: ``cont`` predicts s_{i+1} from z_<=i, ``recon``
 reconstructs s_i from z_<=i, ``frozen`` has none) and the output stream y (the answer, or the
 action stream of :mod:`.action_head`). Every example's sequence is packed into rows of one
-batch (:class:`.packing.Canvas`), so the pass is one backbone call, in three steps:
+batch (:class:`.packing.Canvas`), so the pass is one backbone call (in training shared with
+pass 3, :meth:`.model.UniLaDiR._continuation_and_diffusion`), in three steps:
 
 * :func:`layout`: the mask and the segments of every example (:mod:`.masks`);
 * :func:`fill`: the inputs of every segment put on the canvas, and the rows and labels of each

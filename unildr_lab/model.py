@@ -6,8 +6,9 @@ Training (:meth:`UniLaDiR.loss`) runs the three packed passes
 1. latent encoding ``[s_1; q; ...; s_K; q] -> z_i*``            (:mod:`.encoder`)
 2. continuation ``[x; z_1*; s_2; z_2*; ...; z_K*; y]``         -> ``L_cont``, ``L_out``, stop CE
                                                                    (:mod:`.continuation`)
-3. diffusion ``[x; z_1^t; z_1*; ...; z_K^t; z_K*]``            -> ``L_diff``
+3. diffusion ``[x; z_1^t; z_1*; ...; z_K^t; z_K*]``            -> ``L_diff`` (:mod:`.diffusion`)
 
+(passes 2 and 3 in one backbone call that holds x once, :meth:`UniLaDiR._continuation_and_diffusion`)
 and returns :class:`LossTerms` with ``total = cont + lambda_y * out + lambda_stop * stop +
 lambda * diff`` (paper Eq. 3 and 5). Token losses are means over tokens (and over feature
 dimensions for continuous targets), so ``lambda`` weighs comparable quantities whatever K is;
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from . import mot
+from . import continuation, diffusion, mot
 from .action_head import ActionHead, context_embeds
 from .backbones import build_backbone
 from .chain import Example, validate_example, values_ok
@@ -36,8 +37,7 @@ from .embed import Embedder
 from .encoder import LatentEncoder
 from .generators import make_generator
 from .heads import Heads
-from .masks import diffusion_mask
-from .packing import Canvas, Packed
+from .packing import Canvas, Packed, share_input
 
 
 @dataclass
@@ -173,46 +173,39 @@ class UniLaDiR(nn.Module):
 
     # --- pass 3: diffusion ---------------------------------------------------------------
     def _diffusion(self, examples, z_star, xs, estimates: bool = False):
-        """``L_diff``; with ``estimates``, also the generator's clean estimate of every block,
-        detached, one (K_b, Q, d) per example: ``(loss, [z_hat_b])``."""
-        cfg = self.cfg
-        Ks = [z.shape[0] for z in z_star]
-        if sum(Ks) == 0:
+        """Pass 3 alone: ``L_diff``; with ``estimates``, also the generator's clean estimate of
+        every block, detached, one (K_b, Q, d) per example: ``(loss, [z_hat_b])``."""
+        if sum(z.shape[0] for z in z_star) == 0:
             zero = self.embed.latent_in.weight.new_zeros(())
             return (zero, [z.detach() for z in z_star]) if estimates else zero
-        M = cfg.diffusion_samples
-        z_all = torch.cat([z for z in z_star if z.shape[0]])                 # (N, Q, d)
-        N = z_all.shape[0]
-        nb = self.generator.training_inputs(z_all, M, self.noise_seeds)      # sg(z*) inside
-        noisy = self.embed.block(nb.z_in, "noisy", nb.t)                     # (M * N, Q, D)
-        clean = self.embed.block(z_all.detach(), "clean")                    # (N, Q, D)
-        layouts = [diffusion_mask(x.shape[0], cfg.n_query, K, M) for x, K in zip(xs, Ks, strict=True)]
-        canvas = Canvas(layouts, cfg.hidden_size, self.embed.latent_in.weight)
-        spans: dict[str, list] = {"input": [], "noisy": [], "clean": []}
-        src: dict[str, list[int]] = {"noisy": [], "clean": []}     # rows of the noisy / clean blocks
-        n0 = 0
-        for b, (_, segs) in enumerate(layouts):
-            copy = 0                                               # draw m of a block: row m * N + n
-            for seg in segs:
-                spans[seg.kind].append((b, seg.start, seg.length))
-                if seg.kind == "noisy":
-                    src["noisy"].append(copy * N + n0 + seg.step - 1)
-                    copy += 1
-                elif seg.kind == "clean":
-                    src["clean"].append(n0 + seg.step - 1)
-                    copy = 0
-            n0 += Ks[b]
-        canvas.put_spans(spans["input"], torch.cat(xs))
-        for kind, blocks in (("noisy", noisy), ("clean", clean)):
-            canvas.put_spans(spans[kind], blocks[torch.tensor(src[kind])].reshape(-1, cfg.hidden_size))
-        h = self._run(canvas.build())
-        by_row = [spans["noisy"][j] for j in sorted(range(M * N), key=src["noisy"].__getitem__)]
-        pred = self.heads.velocity(h[canvas.rows(by_row, h.device).view(-1, cfg.n_query)])  # as nb
-        loss = self.generator.loss(pred, nb)
+        out = diffusion.diffusion_loss(self, z_star, xs, estimates)
         if not estimates:
-            return loss
-        z_hat = self.generator.estimate(pred.detach(), nb)[:N].to(z_all.dtype)    # draw 0: (N, Q, d)
-        return loss, list(z_hat.split(Ks))
+            return out
+        loss, z_hat = out
+        return loss, list(z_hat.to(z_star[0].dtype).split([z.shape[0] for z in z_star]))
+
+    # --- passes 2 and 3 in one backbone call ---------------------------------------------
+    def _continuation_and_diffusion(self, examples, z_star, targets, xs):
+        """``(L_cont, L_out, stop CE, L_diff)`` from one backbone call that holds both passes.
+
+        x reads x alone, causally, in pass 2 and in pass 3, at the same positions and on the
+        same expert, so its hidden states are the same in both: each example's row holds x once,
+        then pass 2's other segments, then pass 3's (:func:`.packing.share_input`), and no token
+        of one pass reads a token of the other. The losses are those of the two passes run one
+        after the other, with the same random draws in the same order (``tests/test_model.py``);
+        the backbone just sees x once instead of twice. ``targets``: pass 3's blocks
+        (:meth:`diffusion_targets`), at least one."""
+        cfg = self.cfg
+        lay2, tsteps = continuation.layout(cfg, examples, z_star, xs)
+        lay3 = diffusion.layout(cfg, xs, [z.shape[0] for z in targets])
+        shared = [share_input(a, b) for a, b in zip(lay2, lay3, strict=True)]
+        canvas = Canvas([(m, s2 + s3) for m, s2, s3, _ in shared], cfg.hidden_size,
+                        self.embed.latent_in.weight, positions=[pos for *_, pos in shared])
+        g = continuation.fill(self, canvas, [(None, s2) for _, s2, _, _ in shared], tsteps,
+                              examples, z_star, xs)
+        draws = diffusion.fill(self, canvas, [s3 for _, _, s3, _ in shared], targets, xs)
+        h = self._run(canvas.build())
+        return (*continuation.losses(self, h, g), diffusion.loss(self, h, canvas, draws))
 
     # --- the joint objective -------------------------------------------------------------
     def loss(self, examples: list[Example], diffusion: bool = True,
@@ -235,9 +228,12 @@ class UniLaDiR(nn.Module):
             z_read = [zh if p else z for z, zh, p in zip(z_star, z_hat, pick, strict=True)]
             cont, out, stop = self._continuation(examples, z_read, xs)
         else:
-            cont, out, stop = self._continuation(examples, z_star, xs)
-            diff = (self._diffusion(examples, self.diffusion_targets(examples, z_star), xs)
-                    if diffusion and cfg.reasoning else cont * 0)
+            targets = self.diffusion_targets(examples, z_star) if diffusion and cfg.reasoning else []
+            if any(z.shape[0] for z in targets):
+                cont, out, stop, diff = self._continuation_and_diffusion(examples, z_star, targets, xs)
+            else:                                   # no diffusion pass, or no block to diffuse
+                cont, out, stop = self._continuation(examples, z_star, xs)
+                diff = self._diffusion(examples, targets, xs) if targets else cont * 0
         total = cont + cfg.lambda_y * out + cfg.lambda_stop * stop + cfg.lambda_diff * diff
         return LossTerms(cont, out, stop, diff, total)
 

@@ -67,9 +67,12 @@ def _positions(segments: tuple[Segment, ...]) -> Tensor:
 
 class Canvas:
     def __init__(self, layouts: list[tuple[Tensor, list[Segment]]], hidden: int,
-                 like: Tensor, pack: bool = True):
+                 like: Tensor, pack: bool = True, positions: list[Tensor] | None = None):
+        """``positions[b]`` (L_b,): example b's position ids, where its segments alone do not
+        say them (a :func:`share_input` layout); None: the inference positions of the segments."""
         self.masks = [m for m, _ in layouts]
         self.segments = [tuple(s) for _, s in layouts]
+        self.positions = positions
         lengths = [m.shape[0] for m in self.masks]
         self.L = max(lengths)
         if pack:
@@ -126,11 +129,42 @@ class Canvas:
         mask = torch.eye(L, dtype=torch.bool).repeat(R, 1, 1)       # padding reads only itself
         valid = torch.zeros(R, L, dtype=torch.bool)
         positions = torch.zeros(R, L, dtype=torch.long)
-        for m, segs, r, o in zip(self.masks, self.segments, self.row, self.offset, strict=True):
+        for b, (m, segs, r, o) in enumerate(zip(self.masks, self.segments, self.row, self.offset,
+                                                strict=True)):
             n = m.shape[0]
             mask[r, o: o + n, o: o + n] = m
             valid[r, o: o + n] = True
-            positions[r, o: o + n] = _positions(segs)
+            positions[r, o: o + n] = _positions(segs) if self.positions is None else self.positions[b]
         dev = self.like.device
         return Packed(flat.view(R, L, self.D), mask.to(dev), positions.to(dev),
                       self.experts.to(dev), valid.to(dev), self.segments, self.row, self.offset)
+
+
+def share_input(first: tuple[Tensor, list[Segment]], second: tuple[Tensor, list[Segment]]
+                ) -> tuple[Tensor, tuple[Segment, ...], tuple[Segment, ...], Tensor]:
+    """One layout for two passes of one example that start with the same input x, held once.
+
+    ``first`` and ``second`` are ``(mask, segments)`` of two passes whose first segment is x and
+    in which x reads x alone, the same way: then x's hidden states are the same in both passes,
+    and one copy can serve both (``docs/design.md#positions-packing-and-the-joint-loss``). The
+    layout is ``[first; second without x]``: the first pass's rows read what they read; the
+    second's read x where they read their own x, and their own segments; no row of one pass
+    reads the other's. Returns ``(mask (L, L), first's segments, second's segments without x
+    and shifted past the first, positions (L,))``, ``L = L_1 + L_2 - len(x)``.
+    """
+    (m1, s1), (m2, s2) = first, second
+    x = s1[0].length
+    if s1[0].kind != "input" or s2[0].kind != "input" or s2[0].length != x:
+        raise ValueError("share_input needs two layouts that start with the same input segment")
+    if m1[:x, x:].any() or m2[:x, x:].any() or not torch.equal(m1[:x, :x], m2[:x, :x]):
+        raise ValueError("share_input needs x to read x alone, the same way, in both layouts")
+    n1, n2 = m1.shape[0], m2.shape[0]
+    L = n1 + n2 - x
+    mask = torch.zeros(L, L, dtype=torch.bool)
+    mask[:n1, :n1] = m1
+    mask[n1:, :x] = m2[x:, :x]
+    mask[n1:, n1:] = m2[x:, x:]
+    shift = n1 - x
+    moved = tuple(Segment(s.kind, s.start + shift, s.stop + shift, s.step, s.text) for s in s2[1:])
+    positions = torch.cat((_positions(tuple(s1)), _positions(tuple(s2))[x:]))
+    return mask, tuple(s1), moved, positions
