@@ -173,6 +173,29 @@ def test_aliases_share_one_run():
     assert canonical("l2") == "l2"
 
 
+def test_the_pool_starts_the_longest_runs_first():
+    """Most examples seen first (steps x batch, of the plan or the preset), then reasoning runs
+    before ``direct``, then plan order: the short runs finish the pool."""
+    from unildr_lab.reproduce import longest_first
+    from unildr_lab.tasks import get_task
+
+    def job(task, run, seed, steps=None, batch=None):
+        return (task, run, seed, f"{task}/{run}/{seed}", steps, 4, ("intact",), {},
+                {"batch_size": batch} if batch else {})
+
+    todo = [job("pointer-chase", "direct", 0), job("pointer-chase", "unildr", 0),
+            job("tabletop", "direct", 0), job("tabletop", "l2", 0), job("tabletop", "l2", 1),
+            job("pointer-chase", "unildr", 1, steps=10**6)]
+    pc, tt = (get_task(t).train_preset() for t in ("pointer-chase", "tabletop"))
+    assert tt["steps"] * tt["batch_size"] > pc["steps"] * pc["batch_size"]
+    order = [(t, r, s) for t, r, s, *_ in longest_first(todo)]
+    assert order == [("pointer-chase", "unildr", 1), ("tabletop", "l2", 0), ("tabletop", "l2", 1),
+                     ("tabletop", "direct", 0), ("pointer-chase", "unildr", 0),
+                     ("pointer-chase", "direct", 0)]
+    small = [job("tabletop", "unildr", 0, batch=2), job("tabletop", "direct", 0)]
+    assert [r for _, r, *_ in longest_first(small)] == ["direct", "unildr"]
+
+
 def test_every_variant_is_in_an_analysis_and_plans_cover_both_toys():
     used = {v for a in ANALYSES.values() for v in a["variants"]}
     assert used | {"unildr"} >= set(VARIANTS) - {"unildr"}

@@ -153,6 +153,21 @@ def share_input(first: tuple[Tensor, list[Segment]], second: tuple[Tensor, list[
     and shifted past the first, positions (L,))``, ``L = L_1 + L_2 - len(x)``.
     """
     (m1, s1), (m2, s2) = first, second
+    key = (tuple(s1), tuple(s2))
+    hit = _shared.get(key)
+    if hit is not None and torch.equal(hit[0], m1) and torch.equal(hit[1], m2):
+        mask, segs1, moved, positions = hit[2]
+        return mask.clone(), segs1, moved, positions.clone()
+    out = _share_input(m1, s1, m2, s2)
+    if len(_shared) < 4096:        # layouts are functions of a few lengths: few distinct ones
+        _shared[key] = (m1.clone(), m2.clone(), out)
+    return out[0].clone(), out[1], out[2], out[3].clone()
+
+
+_shared: dict = {}     # (segments of both) -> (both masks, share_input's result)
+
+
+def _share_input(m1: Tensor, s1, m2: Tensor, s2):
     x = s1[0].length
     if s1[0].kind != "input" or s2[0].kind != "input" or s2[0].length != x:
         raise ValueError("share_input needs two layouts that start with the same input segment")

@@ -151,6 +151,7 @@ def reproduce(plan: Plan, runs_dir: Path, out_dir: Path, jobs: int = 1, progress
                 todo.append((task, run, seed, str(runs_dir / task / run / f"seed{seed}"), steps, n, ivs,
                              (plan.model_overrides or {}).get(task, {}),
                              (plan.train_overrides or {}).get(task, {})))
+    todo = longest_first(todo)
     threads = max(1, (os.cpu_count() or 1) // jobs)
     trained = sum(not (Path(j[3]) / "metrics.json").exists() for j in todo)
     rows: list[dict] = []
@@ -172,6 +173,29 @@ def reproduce(plan: Plan, runs_dir: Path, out_dir: Path, jobs: int = 1, progress
                      "steps": plan.steps, "eval_n": plan.eval_n}}
     write_results(results, meta, out_dir)
     return {"rows": results, "meta": meta}
+
+
+def longest_first(todo: list[tuple]) -> list[tuple]:
+    """The jobs in the order the pool starts them: the most training examples first (steps x
+    batch size, of the plan or the task's preset), a run that reasons before one that does not
+    (``direct`` trains one short pass a step), otherwise in plan order. The pool ends with one
+    job running alone while the other slots are idle; started last, the shortest runs keep that
+    tail short."""
+    from .tasks import get_task
+
+    presets = {}
+
+    def examples_seen(job) -> int:
+        task, run, _, _, steps, _, _, _, train_kw = job
+        if task not in presets:
+            presets[task] = get_task(task).train_preset()
+        preset = {**presets[task], **train_kw}
+        return (steps or preset["steps"]) * preset["batch_size"]
+
+    def reasons(job) -> bool:
+        return get_variant(job[1]).overrides.get("reasoning", True)
+
+    return sorted(todo, key=lambda j: (-examples_seen(j), not reasons(j)))
 
 
 def _expand(plan: Plan, rows: list[dict]) -> list[dict]:
