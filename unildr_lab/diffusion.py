@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .generators import NoisyBlocks
 from .masks import Segment, diffusion_mask
 from .packing import Canvas
 
@@ -28,7 +29,7 @@ class Draws:
     (noisy blocks in copy-major order, ``m * N + n``), and the canvas spans of the noisy blocks
     in that same order."""
 
-    nb: object
+    nb: NoisyBlocks
     noisy_spans: list[tuple[int, int, int]]
     N: int
 
