@@ -10,9 +10,10 @@ initialised models of the tabletop preset: the latent policy (``unildr``) with o
 chain every 4 decisions, and ``direct``.
 
 Speed does not depend on the weights, except through the chain length K that the stop head
-chooses. A trained policy generates the task's three blocks (image, point cloud, state) at
-every update, so the latent model's stop head is set to always continue and ``max_blocks``
-to 3 (K = 3, 3 ODE steps each), and, as the worst case, to the preset's ``max_blocks`` = 4.
+chooses. A trained policy generates the next keyframe's three blocks (state, point cloud,
+image) at every update, and one more state block per relay hop, so the latent model's stop head
+is set to always continue and ``max_blocks`` to 3 (K = 3, 3 ODE steps each: a chain without
+hops), and, as the worst case, to the preset's ``max_blocks`` (a relay of the most hops).
 The same measurement is part of ``benchmarks/run.py``.
 """
 
