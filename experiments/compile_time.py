@@ -29,6 +29,7 @@ import unildr_lab.backbones.tiny as tiny
 from unildr_lab import runs
 from unildr_lab.model import UniLaDiR
 from unildr_lab.tasks import get_task
+from unildr_lab.train import adamw
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curve import parse_fields  # noqa: E402  (the sibling script's t. / m. / r. fields)
@@ -85,7 +86,7 @@ def time_steps(args, task_kw: dict, over: dict, train_kw: dict) -> None:
     torch.manual_seed(0)
     model = UniLaDiR(cfg)
     compiled(model, args.mode)
-    opt = torch.optim.AdamW(model.parameters(), 1e-3, betas=(0.9, 0.95), foreach=True)  # as the trainer
+    opt = adamw(model.parameters(), 1e-3)  # as the trainer
     batch_size = {**task.train_preset(), **train_kw}["batch_size"]
     batches = [task.batch(i, batch_size, 0) for i in range(args.batches)]
 

@@ -33,6 +33,7 @@ import torch
 from unildr_lab import mot, packing, runs
 from unildr_lab.model import UniLaDiR
 from unildr_lab.tasks import get_task
+from unildr_lab.train import adamw
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curve import parse_fields  # noqa: E402  (the sibling script's t. / m. / r. fields)
@@ -57,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
         task = task.for_config(cfg)
     torch.manual_seed(0)
     model = UniLaDiR(cfg)
-    opt = torch.optim.AdamW(model.parameters(), 1e-3, betas=(0.9, 0.95), foreach=True)  # as the trainer
+    opt = adamw(model.parameters(), 1e-3)  # as the trainer
     batch_size = {**task.train_preset(), **train_kw}["batch_size"]
     batches = [task.batch(i, batch_size, 0) for i in range(args.steps + 5)]
 
@@ -119,7 +120,7 @@ def compare(cfg, batches, windows: int, setups: dict) -> None:
         model = UniLaDiR(cfg)
         if change is not None:
             change(model)
-        opt = torch.optim.AdamW(model.parameters(), 1e-3, betas=(0.9, 0.95), foreach=True)
+        opt = adamw(model.parameters(), 1e-3)
         runs_[name] = (model, opt, [])
     for _ in range(windows):
         for model, opt, times in runs_.values():

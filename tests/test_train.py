@@ -17,7 +17,7 @@ from safetensors.torch import load_file
 from unildr_lab import runs
 from unildr_lab.seeds import held_out_seed
 from unildr_lab.tasks.pointer_chase import PointerChase
-from unildr_lab.train import TrainConfig, Trainer, lr_at
+from unildr_lab.train import TrainConfig, Trainer, adamw, lr_at
 
 TINY = dict(hidden_size=32, num_layers=1, num_heads=2, d_latent=8, n_query=2)
 RUN_FILES = {"config.json", "metrics.json", "model.safetensors", "trainer.json", "trainer.safetensors"}
@@ -204,22 +204,55 @@ def test_no_temporary_files_are_left_behind(tmp_path):
     assert not [n for n in names if n.startswith(".") or n.endswith(".tmp")]
 
 
-def test_the_optimizer_is_the_multi_tensor_adamw_bit_for_bit(monkeypatch):
-    """The trainer's AdamW runs ``foreach`` (one kernel per update term over all parameters):
-    the same per-element arithmetic as the per-parameter loop, so the weights are the same bits."""
+def test_the_trainer_runs_the_fused_adamw(monkeypatch):
     made = []
     real = torch.optim.AdamW
 
     def spy(*a, **k):
-        made.append(k.get("foreach"))
+        made.append((k.get("fused"), k.get("betas")))
         return real(*a, **k)
 
     monkeypatch.setattr(torch.optim, "AdamW", spy)
-    fast = run(None, weight_decay=0.01)
-    assert made == [True]
-    monkeypatch.setattr(torch.optim, "AdamW", lambda *a, **k: real(*a, **{**k, "foreach": False}))
-    loop = run(None, weight_decay=0.01)
-    assert_same_tensors(fast.state_dict(), loop.state_dict())
+    run(None, weight_decay=0.01)
+    assert made == [(True, (0.9, 0.95))]
+
+
+def adamw_float64(w, grads, lr, wd, betas, eps=1e-8):
+    """AdamW (decoupled weight decay, bias-corrected moments) written out in float64."""
+    w, m, v = w.double(), torch.zeros_like(w, dtype=torch.float64), torch.zeros_like(w, dtype=torch.float64)
+    for k, g in enumerate(grads, start=1):
+        g = g.double()
+        w = w * (1 - lr * wd)
+        m = betas[0] * m + (1 - betas[0]) * g
+        v = betas[1] * v + (1 - betas[1]) * g * g
+        w = w - lr * (m / (1 - betas[0] ** k)) / ((v / (1 - betas[1] ** k)).sqrt() + eps)
+    return w
+
+
+def test_the_fused_adamw_is_adamw_to_float32_rounding():
+    """The trainer's optimizer against AdamW in float64, five steps on fixed gradients.
+
+    The bound is float32's (u = 2^-24 per operation). Gradients of one sign per element keep
+    the moments sums of positive terms, so after step k each carries at most (k + 2) roundings
+    (relative) and the ratio m^ / (sqrt(v^) + eps), at most 1 in size, about 3k + 6; the decay
+    and the subtraction round |w| twice. Summed over the steps, with a factor 2 for the
+    operations this count lumps together."""
+    torch.manual_seed(0)
+    lr, wd, K = 1e-2, 0.1, 5
+    w0 = torch.randn(4096) * 2
+    sign = torch.randn(4096).sign()
+    grads = [sign * (torch.rand(4096) + 0.1) for _ in range(K)]
+    p = torch.nn.Parameter(w0.clone())
+    opt = adamw([p], lr, wd)
+    for g in grads:
+        p.grad = g.clone()
+        opt.step()
+    ref = adamw_float64(w0, grads, lr, wd, (0.9, 0.95))
+    u = 2.0 ** -24
+    bound = 2 * u * sum(lr * (3 * k + 6) + 2 * ref.abs().max().item() for k in range(1, K + 1))
+    err = (p.detach().double() - ref).abs().max().item()
+    assert err <= bound, (err, bound)
+    assert (p.detach().double() - w0.double()).abs().min().item() > 100 * bound   # the steps moved w
 
 
 def test_same_seed_same_weights_other_seed_other_weights():

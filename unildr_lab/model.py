@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from . import continuation, diffusion, mot
+from . import continuation, mot
+from . import diffusion as pass3
 from .action_head import ActionHead, context_embeds
 from .backbones import build_backbone
 from .chain import Example, validate_example, values_ok
@@ -178,7 +179,7 @@ class UniLaDiR(nn.Module):
         if sum(z.shape[0] for z in z_star) == 0:
             zero = self.embed.latent_in.weight.new_zeros(())
             return (zero, [z.detach() for z in z_star]) if estimates else zero
-        out = diffusion.diffusion_loss(self, z_star, xs, estimates)
+        out = pass3.diffusion_loss(self, z_star, xs, estimates)
         if not estimates:
             return out
         loss, z_hat = out
@@ -197,15 +198,15 @@ class UniLaDiR(nn.Module):
         (:meth:`diffusion_targets`), at least one."""
         cfg = self.cfg
         lay2, tsteps = continuation.layout(cfg, examples, z_star, xs)
-        lay3 = diffusion.layout(cfg, xs, [z.shape[0] for z in targets])
+        lay3 = pass3.layout(cfg, xs, [z.shape[0] for z in targets])
         shared = [share_input(a, b) for a, b in zip(lay2, lay3, strict=True)]
         canvas = Canvas([(m, s2 + s3) for m, s2, s3, _ in shared], cfg.hidden_size,
                         self.embed.latent_in.weight, positions=[pos for *_, pos in shared])
         g = continuation.fill(self, canvas, [(None, s2) for _, s2, _, _ in shared], tsteps,
                               examples, z_star, xs)
-        draws = diffusion.fill(self, canvas, [s3 for _, _, s3, _ in shared], targets, xs)
+        draws = pass3.fill(self, canvas, [s3 for _, _, s3, _ in shared], targets, xs)
         h = self._run(canvas.build())
-        return (*continuation.losses(self, h, g), diffusion.loss(self, h, canvas, draws))
+        return (*continuation.losses(self, h, g), pass3.loss(self, h, canvas, draws))
 
     # --- the joint objective -------------------------------------------------------------
     def loss(self, examples: list[Example], diffusion: bool = True,

@@ -55,6 +55,16 @@ NOT_TRAINED = {"janus_path", "ode_steps", "ode_method", "latent_temperature", "a
                "action_temperature"}
 
 
+def adamw(params, lr: float, weight_decay: float = 0.0) -> torch.optim.AdamW:
+    """The trainer's optimizer (the step-time scripts time the same one).
+
+    ``fused``: one kernel per parameter does the whole update in one pass over its elements,
+    instead of one kernel per update term (``foreach``) or per term and parameter (the CPU
+    default); a tiny model's step is mostly such overhead. The same formula rounded in another
+    order: float32 rounding away from the float64 update (``tests/test_train.py`` bounds it)."""
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, betas=(0.9, 0.95), fused=True)
+
+
 def run_config_diffs(saved: dict, current: dict) -> list[str]:
     """``"field: old -> new"`` for each way a run's saved ``config.json`` differs from the run
     ``current`` describes. Another seed, schedule, batch size, task, variant or trained model
@@ -128,10 +138,7 @@ class Trainer:
         self.on_step = on_step
         self.on_eval = on_eval          # on_eval(trainer) after each evaluation (e.g. to print it)
         params = [p for p in model.parameters() if p.requires_grad]
-        # foreach: one multi-tensor kernel per update term instead of a loop over the parameters;
-        # the same per-element arithmetic, bit-identical weights (the CPU default is the loop)
-        self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                                     betas=(0.9, 0.95), foreach=True)
+        self.opt = adamw(params, cfg.lr, cfg.weight_decay)
         self.result = TrainResult(step=0)
 
     # --- checkpoints ---------------------------------------------------------------------
