@@ -100,3 +100,20 @@ def test_committed_results_are_the_merge_of_their_parts(tmp_path):
     assert again["rows"] == committed["rows"]
     assert {k: v for k, v in again["meta"].items() if k != "command"} == {
         k: v for k, v in committed["meta"].items() if k != "command"}
+
+
+def test_committed_results_files_are_rendered_from_results_json():
+    """figures/RESULTS.md and results.csv are what the kit writes from figures/results.json
+    (one invocation or a merge alike): no hand edit of either hides behind the JSON."""
+    import csv
+
+    from unildr_lab.analyses import COLUMNS, results_markdown
+
+    committed = json.loads((ROOT / "figures" / "results.json").read_text())
+    md = (ROOT / "figures" / "RESULTS.md").read_text()
+    assert md == results_markdown(committed["rows"], committed["meta"])
+    with open(ROOT / "figures" / "results.csv") as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == len(committed["rows"])
+    for got, row in zip(table, committed["rows"], strict=True):
+        assert got == {k: str(row[k]) for k in COLUMNS}
