@@ -364,3 +364,50 @@ def test_the_encoder_refuses_images_that_are_not_uint8(task):
     img = render(task.cfg, task.sample(1, seed=4)[0].meta["puzzle"])
     with pytest.raises(ValueError, match="image must be uint8 RGB, got dtype float32"):
         task.encoder(img.astype(np.float32))
+
+
+def _tensors(ex) -> list[torch.Tensor]:
+    return ([p.data for p in ex.inputs] + [s.features for s in ex.steps]
+            + [s.gt for s in ex.steps] + [ex.output.data])
+
+
+def test_memoised_examples_are_the_examples_built_afresh_and_copies():
+    """Examples are memoised by puzzle across the tasks of one config in a process (a worker of
+    ``reproduce`` trains one run after another): a batch drawn again, by another task object, is
+    the one built from the puzzle without the memo, tensor for tensor, and in fresh tensors,
+    so a caller's change never reaches the memo."""
+    cfg = PointerChaseConfig(feature_dim=40)          # a config no other test builds
+    first = PointerChase(cfg).batch(7, 16, seed=3)
+    again = PointerChase(cfg).batch(7, 16, seed=3)    # every example from the memo
+    built = [PointerChase(cfg)._build(ex.meta["puzzle"]) for ex in first]
+    for a, b, (x, steps, y, answer) in zip(first, again, built, strict=True):
+        assert a.meta["answer"] == b.meta["answer"] == answer and a.meta["hops"] == b.meta["hops"]
+        fresh = [p.data for p in x] + [s.features for s in steps] + [s.gt for s in steps] + [y.data]
+        for ta, tb, tf in zip(_tensors(a), _tensors(b), fresh, strict=True):
+            assert torch.equal(ta, tf) and torch.equal(tb, tf) and ta.dtype == tf.dtype
+            assert ta.data_ptr() != tb.data_ptr()
+        b.inputs[0].data.add_(1.0)
+    third = PointerChase(cfg).batch(7, 16, seed=3)
+    assert all(torch.equal(p.data, q.data) for a, c in zip(first, third, strict=True)
+               for p, q in zip(a.inputs, c.inputs, strict=True))
+
+
+def test_another_image_encoder_gets_examples_of_its_own(task):
+    """After ``use_image_encoder`` the task's examples are encoded by the new encoder, not read
+    from the memo its config shares with other tasks."""
+    class Doubled:
+        def __init__(self, enc):
+            self.enc, self.width = enc, enc.width
+
+        def __call__(self, image):
+            return 2 * self.enc(image)
+
+        def pooled(self, image):
+            return 2 * self.enc.pooled(image)
+
+    own = PointerChase()
+    own.use_image_encoder(Doubled(own.encoder))
+    plain, doubled = task.batch(2, 4, seed=0), own.batch(2, 4, seed=0)
+    for a, b in zip(plain, doubled, strict=True):
+        assert torch.equal(2 * a.inputs[0].data, b.inputs[0].data)
+    assert torch.equal(task.batch(2, 4, seed=0)[0].inputs[0].data, plain[0].inputs[0].data)

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -53,6 +53,7 @@ from ..vocab import Vocab
 
 TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
 MEMO_LIMIT = 200_000                        # memoised encoder outputs kept at most
+_EXAMPLES: dict[str, dict] = {}              # config -> puzzle -> example parts (PointerChase.example)
 HELD_OUT_EVERY = 5                          # 1 in 5 grids is held out for evaluation
 DIM = 60                                    # grey level of a cell that is not highlighted
 
@@ -290,6 +291,9 @@ class PointerChase:
         self.cfg = cfg or PointerChaseConfig()
         self.vocab = Vocab(self.cfg.words)
         self.encoder = FrozenPatchEncoder(self.cfg)
+        # puzzle -> (x, steps, y, answer), see example(); shared by the tasks of one config in a
+        # process (reproduce's workers train one run after another)
+        self._examples = _EXAMPLES.setdefault(repr(asdict(self.cfg)), {})
 
     @property
     def feature_dims(self) -> dict[str, int]:
@@ -304,8 +308,28 @@ class PointerChase:
             if not hasattr(encoder, name):
                 raise TypeError(f"use_image_encoder: the encoder has no {name!r}")
         self.encoder = encoder
+        self._examples = {}                         # this task's own: encoded by this encoder
 
     def example(self, puzzle: Puzzle) -> Example:
+        """The example of a puzzle: a pure function of the puzzle and the encoder, so its parts
+        are memoised by the puzzle (the 2 x 2 default has 1944 grids x 4 starts x 4 hop counts)
+        and each draw gets fresh copies of their tensors: a grid's images are rendered and
+        encoded once, not at every draw of it."""
+        key = (puzzle.colours.astype(np.int64).tobytes(), puzzle.pointers.astype(np.int64).tobytes(),
+               tuple(int(u) for u in puzzle.start), int(puzzle.hops))
+        parts = self._examples.get(key)
+        if parts is None:
+            if len(self._examples) >= MEMO_LIMIT:
+                self._examples.clear()
+            parts = self._examples[key] = self._build(puzzle)
+        x, steps, y, answer = parts
+        return Example([Piece(p.modality, p.data.clone()) for p in x],
+                       [Step(s.modality, s.features.clone(), None if s.target is None else s.target.clone())
+                        for s in steps],
+                       Piece(y.modality, y.data.clone()),
+                       meta={"hops": puzzle.hops, "answer": answer, "start": puzzle.start, "puzzle": puzzle})
+
+    def _build(self, puzzle: Puzzle) -> tuple[list[Piece], list[Step], Piece, str]:
         cfg, v = self.cfg, self.vocab
         r0, c0 = puzzle.start
         x = [Piece("image", self.encoder(render(cfg, puzzle))),
@@ -320,9 +344,7 @@ class PointerChase:
                 steps.append(Step("image", self.encoder.pooled(render(cfg, puzzle, highlight=(r, c)))))
         r, c = puzzle.path()[-1]
         answer = cfg.colours[puzzle.colours[r, c]]
-        return Example(x, steps, Piece("text", v.encode(answer)),
-                       meta={"hops": puzzle.hops, "answer": answer, "start": puzzle.start,
-                             "puzzle": puzzle})
+        return x, steps, Piece("text", v.encode(answer)), answer
 
     def sample(self, n: int, seed: int, hops: int | None = None) -> list[Example]:
         """``n`` held-out examples, the same for the same seed: drawn from their own seed stream and
