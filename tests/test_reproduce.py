@@ -181,7 +181,7 @@ def test_the_pool_starts_the_longest_runs_first():
 
     def job(task, run, seed, steps=None, batch=None):
         return (task, run, seed, f"{task}/{run}/{seed}", steps, 4, ("intact",), {},
-                {"batch_size": batch} if batch else {})
+                {"batch_size": batch} if batch else {}, None)
 
     todo = [job("pointer-chase", "direct", 0), job("pointer-chase", "unildr", 0),
             job("tabletop", "direct", 0), job("tabletop", "l2", 0), job("tabletop", "l2", 1),

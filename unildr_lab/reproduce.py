@@ -21,8 +21,9 @@ import json
 import os
 import subprocess
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 from .analyses import ANALYSES, COUNT, METRIC, write_results
@@ -84,29 +85,55 @@ def commit() -> str:
 # --- one job: train a run (if needed) and evaluate it under some interventions ------------------
 
 def _job(task: str, run: str, seed: int, folder: str, steps: int | None, eval_n: int,
-         interventions: tuple[str, ...], model_kw: dict, train_kw: dict, threads: int) -> list[dict]:
+         interventions: tuple[str, ...], model_kw: dict, train_kw: dict, prefix: str | None,
+         threads: int) -> list[dict]:
     """One job on ``threads`` threads; the caller's thread count is restored afterwards (with
     ``--jobs 1`` the job runs in the calling process, whose later runs must not inherit it)."""
+    return _on_threads(threads, _run_job, task, run, seed, folder, steps, eval_n, interventions,
+                       model_kw, train_kw, prefix)
+
+
+def _on_threads(threads: int, fn, *args):
     import torch
 
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        return _run_job(task, run, seed, folder, steps, eval_n, interventions, model_kw, train_kw)
+        return fn(*args)
     finally:
         torch.set_num_threads(before)
 
 
-def _run_job(task: str, run: str, seed: int, folder: str, steps: int | None, eval_n: int,
-             interventions: tuple[str, ...], model_kw: dict, train_kw: dict) -> list[dict]:
+def _prefix_job(task: str, host: str, seed: int, folder: str, n: int, steps: int | None,
+                model_kw: dict, train_kw: dict, threads: int) -> list[dict]:
+    """The first ``n`` steps of a group of runs that share them, trained once as run ``host``
+    stopped at ``n`` (:mod:`.shared_prefix`)."""
     from . import runs
+
+    folder_p = Path(folder)
+    if not (folder_p / "metrics.json").exists():
+        _on_threads(threads, partial(runs.train, task, host, seed, folder_p, steps=steps, progress=False,
+                                     resume=(folder_p / "trainer.json").exists(), stop_at=n,
+                                     model_overrides=model_kw, **train_kw))
+    return []
+
+
+def _run_job(task: str, run: str, seed: int, folder: str, steps: int | None, eval_n: int,
+             interventions: tuple[str, ...], model_kw: dict, train_kw: dict,
+             prefix: str | None = None) -> list[dict]:
+    from . import runs
+    from .shared_prefix import fork
 
     folder_p = Path(folder)
     if (folder_p / "metrics.json").exists():      # finished: reused, if it is this run
         runs.check_finished(folder_p, task, run, seed, steps=steps, model_overrides=model_kw, **train_kw)
     else:                                         # a checkpoint of another run is refused on resume
+        started = (folder_p / "trainer.json").exists()
+        if prefix is not None and not started:    # the first steps, from the group's shared prefix
+            fork(task, Path(prefix), run, seed, folder_p, steps=steps, model_overrides=model_kw, **train_kw)
+            started = True
         runs.train(task, run, seed, folder_p, steps=steps, progress=False,
-                   resume=(folder_p / "trainer.json").exists(), model_overrides=model_kw, **train_kw)
+                   resume=started, model_overrides=model_kw, **train_kw)
     metrics = json.loads((folder_p / "metrics.json").read_text())
     model, task_obj, _ = runs.load_run(folder_p)
     out = []
@@ -139,32 +166,32 @@ def reproduce(plan: Plan, runs_dir: Path, out_dir: Path, jobs: int = 1, progress
     t0 = time.perf_counter()
     code = commit()          # the code this invocation runs (read now: later edits do not count)
     runs_dir, out_dir = Path(runs_dir), Path(out_dir)
-    todo = []
+    todo, prefixes = [], []
     for task in plan.tasks:
         runs_needed = {canonical(v) for v in plan.variants(task)}
         wants_iv = {canonical(v) for v in plan.intervene}
-        for run in sorted(runs_needed):
-            ivs = INTERVENTIONS if (run in wants_iv and run != "direct") else ("intact",)
-            for seed in plan.seeds:
-                steps = (plan.steps or {}).get(task)
-                n = (plan.eval_n or {}).get(task, 100)
-                todo.append((task, run, seed, str(runs_dir / task / run / f"seed{seed}"), steps, n, ivs,
-                             (plan.model_overrides or {}).get(task, {}),
-                             (plan.train_overrides or {}).get(task, {})))
+        steps = (plan.steps or {}).get(task)
+        model_kw = (plan.model_overrides or {}).get(task, {})
+        train_kw = (plan.train_overrides or {}).get(task, {})
+        host, n, members = prefix_group(task, [v for v in VARIANTS if v in runs_needed], steps,
+                                        model_kw, train_kw)
+        for seed in plan.seeds:
+            shared = str(runs_dir / task / f"prefix-{host}" / f"seed{seed}") if members else None
+            if shared is not None:
+                prefixes.append((task, host, seed, shared, n, steps, model_kw, train_kw))
+            for run in sorted(runs_needed):
+                ivs = INTERVENTIONS if (run in wants_iv and run != "direct") else ("intact",)
+                todo.append((task, run, seed, str(runs_dir / task / run / f"seed{seed}"), steps,
+                             (plan.eval_n or {}).get(task, 100), ivs, model_kw, train_kw,
+                             shared if run in members else None))
     todo = longest_first(todo)
     threads = max(1, (os.cpu_count() or 1) // jobs)
     trained = sum(not (Path(j[3]) / "metrics.json").exists() for j in todo)
     rows: list[dict] = []
     bar = tqdm(total=len(todo), desc="reproduce", disable=not progress)
-    if jobs == 1:
-        for j in todo:
-            rows += _job(*j, threads)
-            bar.update()
-    else:
-        with ProcessPoolExecutor(jobs) as pool:
-            for fut in as_completed([pool.submit(_job, *j, threads) for j in todo]):
-                rows += fut.result()
-                bar.update()
+    for out in _schedule(prefixes, todo, jobs, threads):
+        rows += out
+        bar.update()
     bar.close()
     results = _expand(plan, rows)
     meta = {"command": command, "commit": code, "wall_seconds": round(time.perf_counter() - t0, 1),
@@ -173,6 +200,62 @@ def reproduce(plan: Plan, runs_dir: Path, out_dir: Path, jobs: int = 1, progress
                      "steps": plan.steps, "eval_n": plan.eval_n}}
     write_results(results, meta, out_dir)
     return {"rows": results, "meta": meta}
+
+
+def prefix_group(task: str, run_names: list[str], steps: int | None, model_kw: dict,
+                 train_kw: dict) -> tuple[str | None, int, set[str]]:
+    """``(host, N, members)``: the runs of a task that share their first N steps with ``host``
+    (:func:`.shared_prefix.shared_steps`), host included; ``(None, 0, set())`` when none do."""
+    from .shared_prefix import shared_steps
+    from .tasks import get_task
+
+    t = get_task(task)
+    for host in run_names:
+        pairs = {r: shared_steps(t, host, r, steps, model_kw, **train_kw) for r in run_names if r != host}
+        n = max(pairs.values(), default=0)
+        if n:
+            return host, n, {host} | {r for r, k in pairs.items() if k == n}
+    return None, 0, set()
+
+
+def _schedule(prefixes: list[tuple], todo: list[tuple], jobs: int, threads: int):
+    """Run the prefix jobs and the run jobs, ``jobs`` at a time, yielding each run job's rows as
+    it ends. A job whose run starts from a shared prefix (its last field) waits for that prefix;
+    every other job may start at once. Free slots take the first ready job in the order given:
+    the prefixes first (each unblocks its group), then ``todo``'s (:func:`longest_first`)."""
+    def needs(j) -> str | None:
+        shared, folder = j[-1], Path(j[3])
+        if shared is None or (folder / "metrics.json").exists() or (folder / "trainer.json").exists():
+            return None                           # no prefix, or the run has its own checkpoint
+        return shared
+    waiting = [("prefix", p) for p in prefixes
+               if any(needs(j) == p[3] for j in todo) and not (Path(p[3]) / "metrics.json").exists()]
+    blocked = {p[3] for _, p in waiting}
+    waiting += [("run", j) for j in todo]
+    if jobs == 1:
+        for kind, j in waiting:
+            out = _prefix_job(*j, threads) if kind == "prefix" else _job(*j, threads)
+            if kind == "run":
+                yield out
+        return
+    with ProcessPoolExecutor(jobs) as pool:
+        running: dict = {}
+        while waiting or running:
+            while len(running) < jobs:
+                ready = next((w for w in waiting if w[0] == "prefix" or needs(w[1]) not in blocked), None)
+                if ready is None:
+                    break
+                waiting.remove(ready)
+                kind, j = ready
+                running[pool.submit(_prefix_job if kind == "prefix" else _job, *j, threads)] = ready
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                kind, j = running.pop(fut)
+                out = fut.result()
+                if kind == "prefix":
+                    blocked.discard(j[3])
+                else:
+                    yield out
 
 
 def longest_first(todo: list[tuple]) -> list[tuple]:
@@ -186,7 +269,7 @@ def longest_first(todo: list[tuple]) -> list[tuple]:
     presets = {}
 
     def examples_seen(job) -> int:
-        task, run, _, _, steps, _, _, _, train_kw = job
+        task, run, _, _, steps, _, _, _, train_kw, _ = job
         if task not in presets:
             presets[task] = get_task(task).train_preset()
         preset = {**presets[task], **train_kw}
