@@ -14,6 +14,12 @@ same weights: as the trainer runs it (packed padding left out of the backbone's 
 ``valid``) and with the padding computed like any row (the backbone called without ``valid``),
 and prints the median of each and their ratio.
 
+``--data`` times the batch making alone instead (what the step timing leaves out, and a run
+pays at every step): ``--steps`` training batches drawn by a task object, after its first
+(which builds its lazy data), then the same by a second task object of the same config, as a
+process's later runs draw them (pointer-chase's examples are memoised per config in the
+process, :meth:`.PointerChase.example`).
+
 ``--passes`` does the same for passes 2 and 3: in one backbone call that holds x once, as the
 trainer runs them (:meth:`UniLaDiR._continuation_and_diffusion`), or in two calls, one per pass,
 each with its own copy of x (the same losses and gradients, ``tests/test_model.py``).
@@ -49,13 +55,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--passes", action="store_true",
                     help="also compare with passes 2 and 3 in two backbone calls")
     ap.add_argument("--windows", type=int, default=5, help="alternating windows of --padding / --passes")
+    ap.add_argument("--data", action="store_true", help="time the batch making alone (see above)")
     ap.add_argument("fields", nargs="*", help="t.FIELD=V, m.FIELD=V, r.FIELD=V")
     args = ap.parse_args(argv)
     task_kw, over, train_kw = parse_fields(args.fields)
-    task = get_task(args.task, **task_kw)
-    cfg = runs.model_config(task, args.variant, **over)
-    if hasattr(task, "for_config"):
-        task = task.for_config(cfg)
+    task, cfg = configured(args.task, args.variant, task_kw, over)
+    if args.data:
+        batch_size = {**task.train_preset(), **train_kw}["batch_size"]
+        for label in ("a task object", "a second task object of the same config"):
+            task = configured(args.task, args.variant, task_kw, over)[0]
+            task.batch(0, batch_size, 0)
+            t0 = time.perf_counter()
+            for i in range(1, args.steps + 1):
+                task.batch(i, batch_size, 0)
+            ms = (time.perf_counter() - t0) / args.steps * 1e3
+            print(f"{args.task} batches 1..{args.steps} of {batch_size}, {label}: {ms:.1f} ms a batch")
+        return
     torch.manual_seed(0)
     model = UniLaDiR(cfg)
     opt = adamw(model.parameters(), 1e-3)  # as the trainer
@@ -87,6 +102,15 @@ def main(argv: list[str] | None = None) -> None:
         compare(cfg, batches, args.windows, {"padding skipped": None, "padding computed": with_padding})
     if args.passes:
         compare(cfg, batches, args.windows, {"x shared": None, "one call per pass": two_calls})
+
+
+def configured(name: str, variant: str, task_kw: dict, over: dict):
+    """``(task, model config)`` of ``variant``, the task configured for its model."""
+    task = get_task(name, **task_kw)
+    cfg = runs.model_config(task, variant, **over)
+    if hasattr(task, "for_config"):
+        task = task.for_config(cfg)
+    return task, cfg
 
 
 def train_step(model: UniLaDiR, opt: torch.optim.Optimizer, batch) -> None:

@@ -134,6 +134,10 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
         assert len(re.search(rf"{name}: ms/step (.*), median", out).group(1).split(" / ")) == 2
     assert re.search(r"padding skipped / padding computed: \d+\.\d\d", out)   # two windows each,
     assert re.search(r"x shared / one call per pass: \d+\.\d\d", out)         # then the ratio
+    step_time.main(["--task", "pointer-chase", "--steps", "3", "--data", "r.batch_size=4"])
+    lines = capsys.readouterr().out.splitlines()
+    assert [re.fullmatch(r"pointer-chase batches 1..3 of 4, (.*): \d+\.\d ms a batch", x).group(1)
+            for x in lines] == ["a task object", "a second task object of the same config"]
     with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V"):
         step_time.main(["x.grid=3"])
 
@@ -235,3 +239,21 @@ def test_hop_sweep_trains_each_knob_setting_reuses_finished_runs_and_refuses_oth
     assert not (runs / "unildr-h3-s0").exists()     # refused before anything was trained
     with pytest.raises(SystemExit, match="--hops"):
         sweep.main(["t.relay_hops=2"])
+
+
+def test_compare_runs_says_same_only_for_the_same_runs(tmp_path, capsys):
+    from unildr_lab import runs
+
+    compare = load_script("compare_runs")
+    kw = dict(steps=3, progress=False, model_overrides={"hidden_size": 16, "num_layers": 1}, batch_size=2)
+    for root in ("a", "b"):
+        for folder in ("unildr/seed0", "prefix-unildr/seed0"):
+            runs.train("pointer-chase", "unildr", 0, tmp_path / root / "pointer-chase" / folder, **kw)
+    runs.train("pointer-chase", "unildr", 1, tmp_path / "a" / "pointer-chase" / "unildr" / "seed1", **kw)
+    runs.train("pointer-chase", "unildr", 2, tmp_path / "b" / "pointer-chase" / "unildr" / "seed1", **kw)
+    assert compare.main([str(tmp_path / "a"), str(tmp_path / "b")]) == 1
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "pointer-chase/unildr/seed0: same"
+    assert out[1].startswith("pointer-chase/unildr/seed1: ") and "weight tensors differ" in out[1]
+    assert "logged losses differ" in out[1] and out[2] == "1 of 2 runs the same"
+    assert compare.main([str(tmp_path / "a"), str(tmp_path / "nothing")]) == 2
