@@ -100,6 +100,24 @@ def test_evaluate_data_seed(trained, capsys):
     assert a["n_by_hops"] != c["n_by_hops"] or a["mean_blocks"] != c["mean_blocks"]
 
 
+def test_evaluate_with_another_inference_setting(trained, capsys):
+    """``--set`` evaluates the same weights sampled another way: the result is that of the model
+    loaded with the setting, the JSON names it, and a field the weights depend on is refused."""
+    from unildr_lab.evaluate import evaluate_answers
+
+    rc, res, _ = evaluate(capsys, trained[0], "--set", "ode_steps=1", "--set", "ode_method=midpoint")
+    assert rc == 0 and res["settings"] == {"ode_steps": 1, "ode_method": "midpoint"}
+    model, task, _ = runs.load_run(trained[0], ode_steps=1, ode_method="midpoint")
+    assert (model.cfg.ode_steps, model.cfg.ode_method) == (1, "midpoint")
+    again = evaluate_answers(model, task, n=8, data_seed=held_out_seed(0))
+    assert res["accuracy"] == again["accuracy"] and res["mean_blocks"] == again["mean_blocks"]
+    rc, _, err = evaluate(capsys, trained[0], "--set", "hidden_size=16")
+    assert rc == 2 and "'hidden_size' is not an inference setting: the weights were trained with it" in err
+    with pytest.raises(SystemExit):
+        evaluate(capsys, trained[0], "--set", "ode_steps")
+    assert "expected FIELD=V, got 'ode_steps'" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("intervention", INTERVENTIONS)
 def test_every_intervention(trained, capsys, intervention):
     rc, res, _ = evaluate(capsys, trained[0], "--intervention", intervention)

@@ -37,7 +37,8 @@ def _cmd_evaluate(args) -> int:
     from .checkpoint import write_json
     from .runs import load_run
 
-    model, task, cfg_json = load_run(Path(args.checkpoint))
+    settings = dict(args.set or [])
+    model, task, cfg_json = load_run(Path(args.checkpoint), **settings)
     if args.intervention != "intact" and not model.cfg.reasoning:
         # a model without a chain would report its intact accuracy under every intervention
         raise ValueError(f"--intervention {args.intervention} needs a latent chain, but "
@@ -47,7 +48,8 @@ def _cmd_evaluate(args) -> int:
     res = task.evaluate(model, n=args.n, data_seed=data_seed, intervention=args.intervention,
                         progress=not args.quiet)
     res = {"checkpoint": str(args.checkpoint), "task": task.name,
-           "variant": cfg_json.get("variant"), "train_seed": cfg_json.get("seed"), **res}
+           "variant": cfg_json.get("variant"), "train_seed": cfg_json.get("seed"),
+           **({"settings": settings} if settings else {}), **res}
     shown = {k: v for k, v in res.items() if k not in ("correct",)}
     print(json.dumps(shown, indent=2))
     if args.json:
@@ -150,8 +152,20 @@ def _count(minimum: int):
     return parse
 
 
+def _setting(text: str) -> tuple[str, object]:
+    """An argparse type: ``FIELD=V``, the value read as JSON where it parses (``5``, ``0.5``)."""
+    field, eq, value = text.partition("=")
+    if not eq or not field:
+        raise argparse.ArgumentTypeError(f"expected FIELD=V, got {text!r}")
+    try:
+        return field, json.loads(value)
+    except json.JSONDecodeError:
+        return field, value
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .tasks import TASKS, TOYS
+    from .train import INFERENCE_SETTINGS
     from .variants import INTERVENTIONS, VARIANTS
 
     p = argparse.ArgumentParser(prog="unildr-lab", description=__doc__)
@@ -188,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--n", type=_count(1), default=500, help="number of held-out examples")
     e.add_argument("--intervention", default="intact", choices=INTERVENTIONS)
     e.add_argument("--json", default=None, help="write the results to this JSON file")
+    e.add_argument("--set", type=_setting, action="append", metavar="FIELD=V",
+                   help="evaluate with another inference setting (repeatable): "
+                        + ", ".join(INFERENCE_SETTINGS))
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_evaluate)
 

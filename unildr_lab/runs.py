@@ -20,7 +20,7 @@ from .model import UniLaDiR
 from .seeds import held_out_seed
 from .tasks import get_task
 from .tasks.base import ConfiguresForModel, Task
-from .train import TrainConfig, Trainer, run_config_diffs
+from .train import INFERENCE_SETTINGS, TrainConfig, Trainer, run_config_diffs
 from .variants import get_variant
 
 
@@ -224,9 +224,15 @@ def _summary(metrics: dict) -> dict:
 SAVED_BEFORE = {"tabletop": {"instruction_words": "all"}}
 
 
-def load_run(folder: Path):
-    """``(model, task, config_json)`` of a checkpoint folder written by :func:`train`."""
-    model, cfg_json = load_model(folder)
+def load_run(folder: Path, **settings):
+    """``(model, task, config_json)`` of a checkpoint folder written by :func:`train`;
+    ``settings`` replace inference settings of its config (:data:`INFERENCE_SETTINGS`, e.g.
+    ``action_steps=5``: the same weights, integrated in fewer steps)."""
+    bad = sorted(set(settings) - set(INFERENCE_SETTINGS))
+    if bad:
+        raise ValueError(f"{bad[0]!r} is not an inference setting: the weights were trained with it "
+                         f"(settings: {', '.join(INFERENCE_SETTINGS)})")
+    model, cfg_json = load_model(folder, **settings)
     where = Path(folder) / "config.json"
     if "task" not in cfg_json:
         raise CheckpointError(f"{where} names no 'task': not a run written by `unildr-lab train`")

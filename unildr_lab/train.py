@@ -53,6 +53,9 @@ class TrainConfig:
 NOT_TRAJECTORY = {"eval_every", "ckpt_every", "log_every", "progress"}
 NOT_TRAINED = {"janus_path", "ode_steps", "ode_method", "latent_temperature", "action_steps",
                "action_temperature"}
+#: What a trained run may be evaluated with instead (``evaluate --set``, :func:`.runs.load_run`):
+#: the inference settings among those fields (the same weights, sampled another way).
+INFERENCE_SETTINGS = tuple(sorted(NOT_TRAINED - {"janus_path"}))
 
 
 def adamw(params, lr: float, weight_decay: float = 0.0) -> torch.optim.AdamW:
