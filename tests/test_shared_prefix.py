@@ -72,7 +72,10 @@ def test_a_fork_that_would_not_be_the_run_is_refused(tabletop, tmp_path):
     runs.train("tabletop", "unildr", 0, tmp_path / "late", stop_at=4, **kw)
     with pytest.raises(CheckpointError, match="holds step 4 .* shares 3 first steps"):
         fork("tabletop", tmp_path / "late", "l2", 0, tmp_path / "c", **args)
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    other = r"a prefix of another configuration \(train.batch_size: 2 -> 3"
+    with pytest.raises(CheckpointError, match=other):
+        fork("tabletop", tmp_path / "prefix", "l2", 0, tmp_path / "d", **{**args, "batch_size": 3})
+    assert not any((tmp_path / f).exists() for f in "abcd")
 
 
 def test_reproduce_trains_a_groups_first_steps_once_and_forks_its_members(tmp_path):

@@ -13,6 +13,10 @@ runs and evaluations are never redone: each run folder holds its checkpoint and
 ``results.csv`` / ``results.json`` (one row per task x variant x seed x intervention),
 ``RESULTS.md`` (every number read from ``results.json``) and one figure per analysis, all
 written by :mod:`unildr_lab.analyses`.
+
+Runs of a task that take their first steps alike (:mod:`unildr_lab.shared_prefix`) train them
+once per seed, into ``RUNS/TASK/prefix-HOST/seedS``, and each continues from a copy of that
+checkpoint; the pool starts a group's runs once its prefix is trained (:func:`_schedule`).
 """
 
 from __future__ import annotations

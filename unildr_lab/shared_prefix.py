@@ -74,7 +74,7 @@ def fork(task_name: str, prefix: Path, variant: str, seed: int, out: Path, steps
     from .model import UniLaDiR
     from .runs import _plan
     from .tasks import get_task
-    from .train import Trainer, _load_optimizer
+    from .train import Trainer, _load_optimizer, run_config_diffs
 
     prefix, out = Path(prefix), Path(out)
     saved = read_json(prefix / "config.json")
@@ -87,11 +87,17 @@ def fork(task_name: str, prefix: Path, variant: str, seed: int, out: Path, steps
                               f"{saved.get('seed')}; run {variant!r} seed {seed} shares "
                               f"{n} first steps with it")
     plan = {"progress": False, **train_overrides}
+    _, host_cfg, host_tcfg, host_extra = _plan(task, saved["variant"], seed, steps, "tiny", None,
+                                               model_overrides, plan)
+    diffs = run_config_diffs(saved, {"model": host_cfg.to_dict(), "train": asdict(host_tcfg), **host_extra})
+    if diffs:                                                   # e.g. a prefix of another batch size
+        raise CheckpointError(f"{prefix} holds a prefix of another configuration ({'; '.join(diffs)}): "
+                              f"run {variant!r} cannot continue it")
     torch.manual_seed(seed)                                     # as runs.train builds a model
     _, cfg, tcfg, extra = _plan(task, variant, seed, steps, "tiny", None, model_overrides, plan)
     model = UniLaDiR(cfg)
     torch.manual_seed(seed)
-    first = UniLaDiR(_plan(task, saved["variant"], seed, steps, "tiny", None, model_overrides, plan)[1])
+    first = UniLaDiR(host_cfg)
     own, init = model.state_dict(), first.state_dict()          # init: the prefix run's first weights
     state = load_file(str(prefix / "model.safetensors"))
     bad = [k for k in state if k not in own or own[k].shape != state[k].shape
