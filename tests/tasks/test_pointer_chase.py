@@ -411,3 +411,12 @@ def test_another_image_encoder_gets_examples_of_its_own(task):
     for a, b in zip(plain, doubled, strict=True):
         assert torch.equal(2 * a.inputs[0].data, b.inputs[0].data)
     assert torch.equal(task.batch(2, 4, seed=0)[0].inputs[0].data, plain[0].inputs[0].data)
+
+
+def test_the_example_memo_keeps_the_latest_two_configs():
+    from unildr_lab.tasks import pointer_chase
+
+    tasks = [PointerChase(PointerChaseConfig(feature_dim=w)) for w in (41, 42, 43)]
+    assert len(pointer_chase._EXAMPLES) <= 2
+    assert tasks[-1]._examples is pointer_chase._EXAMPLES[repr(pointer_chase.asdict(tasks[-1].cfg))]
+    assert all(repr(pointer_chase.asdict(t.cfg)) not in pointer_chase._EXAMPLES for t in tasks[:1])

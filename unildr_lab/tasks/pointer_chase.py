@@ -54,6 +54,7 @@ from ..vocab import Vocab
 TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
 MEMO_LIMIT = 200_000                        # memoised encoder outputs kept at most
 _EXAMPLES: dict[str, dict] = {}              # config -> puzzle -> example parts (PointerChase.example)
+_EXAMPLES_KEEP = 2                           # configs kept per process (oldest dropped first)
 HELD_OUT_EVERY = 5                          # 1 in 5 grids is held out for evaluation
 DIM = 60                                    # grey level of a cell that is not highlighted
 
@@ -293,7 +294,12 @@ class PointerChase:
         self.encoder = FrozenPatchEncoder(self.cfg)
         # puzzle -> (x, steps, y, answer), see example(); shared by the tasks of one config in a
         # process (reproduce's workers train one run after another)
-        self._examples = _EXAMPLES.setdefault(repr(asdict(self.cfg)), {})
+        key = repr(asdict(self.cfg))
+        if key not in _EXAMPLES:
+            while len(_EXAMPLES) >= _EXAMPLES_KEEP:
+                _EXAMPLES.pop(next(iter(_EXAMPLES)))
+            _EXAMPLES[key] = {}
+        self._examples = _EXAMPLES[key]
 
     @property
     def feature_dims(self) -> dict[str, int]:
