@@ -1,4 +1,5 @@
-"""Memoising frozen image encoders: their outputs are a pure function of the pixels."""
+"""Memoising pure functions: frozen image encoders (their outputs depend on the pixels only) and
+per-config data kept by a process for the runs it trains one after another."""
 
 from __future__ import annotations
 
@@ -28,3 +29,13 @@ class PixelMemo:
                 self._outputs.clear()
             self._outputs[key] = out
         return out.clone()
+
+
+def latest(store: dict, key, make: Callable[[], object], keep: int):
+    """``store[key]``, made by ``make()`` if absent; ``store`` keeps the ``keep`` latest keys made
+    (the oldest dropped first): per-config data a process shares among its tasks, bounded."""
+    if key not in store:
+        while len(store) >= keep:
+            store.pop(next(iter(store)))
+        store[key] = make()
+    return store[key]

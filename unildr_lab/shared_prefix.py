@@ -74,7 +74,7 @@ def fork(task_name: str, prefix: Path, variant: str, seed: int, out: Path, steps
     from .model import UniLaDiR
     from .runs import _plan
     from .tasks import get_task
-    from .train import Trainer, _load_optimizer, run_config_diffs
+    from .train import Trainer, run_config_diffs
 
     prefix, out = Path(prefix), Path(out)
     saved = read_json(prefix / "config.json")
@@ -107,14 +107,10 @@ def fork(task_name: str, prefix: Path, variant: str, seed: int, out: Path, steps
                               f"({bad[:3] or 'other trained parameters'}), so it cannot continue it")
     model.load_state_dict({**own, **state})
     trainer = Trainer(model, tcfg, batch_fn=None, loss_fn=None, out=out, extra_config=extra)
-    tensors = load_file(str(prefix / "trainer.safetensors"))
-    _load_optimizer(trainer.opt, tensors, meta)
-    trainer.result.step, trainer.result.seconds = meta["step"], meta["seconds"]
-    trainer.result.history, trainer.result.evals = meta["history"], meta["evals"]
     out.mkdir(parents=True, exist_ok=True)
     rng = torch.get_rng_state()
-    torch.set_rng_state(tensors["rng.torch"])
-    trainer.save()                                              # saves the prefix's RNG state
+    trainer.adopt(load_file(str(prefix / "trainer.safetensors")), meta)   # sets the prefix's RNG state,
+    trainer.save()                                                         # which save() writes
     torch.set_rng_state(rng)
     write_json(out / "fork.json", {"prefix": str(prefix), "variant": saved["variant"], "step": n,
                                    "seconds": meta["seconds"]})

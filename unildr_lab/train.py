@@ -164,11 +164,16 @@ class Trainer:
         self._check_same_run(read_json(self.out / "config.json"))
         tensors = load_file(str(self.out / "trainer.safetensors"))
         load_state(self.model, self.out)
+        self.adopt(tensors, meta)
+        return True
+
+    def adopt(self, tensors: dict, meta: dict) -> None:
+        """Take over a saved trainer state (``trainer.safetensors`` tensors, ``trainer.json``):
+        optimizer moments, the global RNG state, step, history, evaluations and seconds."""
         _load_optimizer(self.opt, tensors, meta)
         torch.set_rng_state(tensors["rng.torch"])
         self.result = TrainResult(step=meta["step"], history=meta["history"], evals=meta["evals"],
                                   seconds=meta["seconds"])
-        return True
 
     def _check_same_run(self, saved: dict) -> None:
         """Refuse to resume a checkpoint written by another run (see :func:`run_config_diffs`)."""

@@ -48,7 +48,7 @@ import torch
 from torch import Tensor
 
 from ..chain import Example, Piece, Step
-from ..memo import PixelMemo
+from ..memo import PixelMemo, latest
 from ..vocab import Vocab
 
 TRAIN_STREAM, EVAL_STREAM = 0x7A1, 0xE7A1   # seed namespaces: training and held-out data never meet
@@ -294,12 +294,7 @@ class PointerChase:
         self.encoder = FrozenPatchEncoder(self.cfg)
         # puzzle -> (x, steps, y, answer), see example(); shared by the tasks of one config in a
         # process (reproduce's workers train one run after another)
-        key = repr(asdict(self.cfg))
-        if key not in _EXAMPLES:
-            while len(_EXAMPLES) >= _EXAMPLES_KEEP:
-                _EXAMPLES.pop(next(iter(_EXAMPLES)))
-            _EXAMPLES[key] = {}
-        self._examples = _EXAMPLES[key]
+        self._examples = latest(_EXAMPLES, repr(asdict(self.cfg)), dict, _EXAMPLES_KEEP)
 
     @property
     def feature_dims(self) -> dict[str, int]:

@@ -39,6 +39,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file
 
 from ...checkpoint import save_tensors
+from ...memo import latest
 from .config import Encoded
 from .expert import Demo, make_demos, pose_targets
 
@@ -97,11 +98,7 @@ class TrainingData:
 
     @classmethod
     def of(cls, task, key: tuple) -> TrainingData:
-        if key not in _SHARED:
-            while len(_SHARED) >= _SHARED_KEEP:
-                _SHARED.pop(next(iter(_SHARED)))
-            _SHARED[key] = cls(task, key)
-        return _SHARED[key]
+        return latest(_SHARED, key, lambda: cls(task, key), _SHARED_KEEP)
 
     # --- the memo ------------------------------------------------------------------------
     def get(self, d: int, what, make):
