@@ -44,12 +44,30 @@ def test_a_changed_value_makes_the_check_fail(tmp_path):
     (tmp_path / "figures" / "results.json").write_text(json.dumps(results))
     readme = "# x\n\n<!-- results:start -->\n<!-- results:end -->\n"
     (tmp_path / "README.md").write_text(readme)
-    (tmp_path / "docs" / "results.md").write_text(readme)
+    (tmp_path / "docs" / "results.md").write_text(readme + "\n<!-- timing:start -->\n<!-- timing:end -->\n")
     assert docs_gen.write(tmp_path) and docs_gen.stale(tmp_path) == []
     row = next(r for r in results["rows"] if r["variant"] == "direct")
     row["value"] += 0.1                                   # the JSON changes, the README does not
     (tmp_path / "figures" / "results.json").write_text(json.dumps(results))
     assert docs_gen.stale(tmp_path) == ["README.md: results", "docs/results.md: results"]
+    results["meta"]["wall_seconds"] += 100                # and so does the invocation's time
+    (tmp_path / "figures" / "results.json").write_text(json.dumps(results))
+    assert docs_gen.stale(tmp_path) == ["README.md: results", "docs/results.md: results",
+                                        "docs/results.md: timing"]
+
+
+def test_the_timing_block_counts_runs_not_rows_and_judges_the_two_hours():
+    results = json.loads((ROOT / "figures" / "results.json").read_text())
+    meta, rows = results["meta"], results["rows"]
+    text = docs_gen.timing(results)
+    assert f"took {meta['wall_seconds']:.0f} s" in text
+    for task in meta["plan"]["tasks"]:                  # aliases of one run are rows, not runs
+        runs = {(r["run"], r["seed"]): r["train_seconds"] for r in rows if r["task"] == task}
+        assert len(runs) < sum(r["task"] == task for r in rows)
+        assert f"Its {len(runs)} {task} runs trained for {sum(runs.values()):.0f} s in all" in text
+    for wall, side in ((docs_gen.TWO_HOURS - 1, "within"), (docs_gen.TWO_HOURS + 1, "over")):
+        meta["wall_seconds"] = wall
+        assert f": {side} the two hours" in docs_gen.timing(results)
 
 
 def test_missing_markers_are_named():

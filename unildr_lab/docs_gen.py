@@ -11,6 +11,7 @@ file               block                                rendered from
 =================  ===================================  ========================================
 README.md          ``results``: the headline table      ``figures/results.json`` (``reproduce``)
 docs/results.md    ``results``: the same table          ``figures/results.json``
+docs/results.md    ``timing``: the invocation's time    ``figures/results.json``
 docs/benchmarks.md ``benchmarks``: the benchmark tables ``figures/benchmarks.json`` (``benchmarks/run.py``)
 README.md          ``tabletop``: its headline line      ``figures/tabletop.json``
 docs/tabletop.md   ``tabletop``: the VLA toy's status    ``figures/tabletop.json``
@@ -122,6 +123,31 @@ def headline_table(results: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+TWO_HOURS = 7200.0      # the issue's bar for the whole plan on the kit's 2-core machine
+
+
+def timing(results: dict) -> str:
+    """What the stored invocation(s) took: wall time against the two-hour bar, then per task the
+    runs' ``train_seconds`` (their range and sum), from a stored ``results.json``."""
+    rows, meta = results["rows"], results["meta"]
+    out = []
+    for m in parts(meta):
+        wall = m["wall_seconds"]
+        side = "within" if wall <= TWO_HOURS else "over"
+        trained = (f", training {m['runs_trained']} of its {m['runs_total']} runs"
+                   if m.get("runs_total") is not None else "")
+        out.append(f"`{m.get('command', 'unildr-lab reproduce')}` at commit `{m['commit']}` took "
+                   f"{wall:.0f} s ({wall / 3600:.2f} hours, `meta.wall_seconds`){trained}: "
+                   f"{side} the two hours ({TWO_HOURS:.0f} s).")
+    for task in meta["plan"]["tasks"]:
+        secs = {(r["run"], r["seed"]): r["train_seconds"] for r in rows      # a run: many rows
+                if r["task"] == task and r.get("train_seconds") is not None}
+        if secs:
+            out.append(f"Its {len(secs)} {task} runs trained for {sum(secs.values()):.0f} s in all "
+                       f"({min(secs.values()):.0f}-{max(secs.values()):.0f} s each, `train_seconds`).")
+    return " ".join(out) + "\n"
+
+
 def _script(path: Path, name: str):
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
@@ -175,7 +201,8 @@ def targets(root: Path = ROOT) -> dict[Path, dict[str, str]]:
     if results.exists():
         table = headline_table(json.loads(results.read_text()))
         out[root / "README.md"] = {"results": table}
-        out[root / "docs" / "results.md"] = {"results": _rel_links(table, 1)}
+        out[root / "docs" / "results.md"] = {"results": _rel_links(table, 1),
+                                              "timing": timing(json.loads(results.read_text()))}
     tabletop = root / TABLETOP_JSON
     if tabletop.exists():
         stored = json.loads(tabletop.read_text())
