@@ -20,6 +20,11 @@ pays at every step): ``--steps`` training batches drawn by a task object, after 
 process's later runs draw them (pointer-chase's examples are memoised per config in the
 process, :meth:`.PointerChase.example`).
 
+``--parts`` splits the same steps into the phases of the trainer's step, the median over the
+steps of each: checking the batch (``validate``), pass 1 (``encode``), embedding x, passes 2
+and 3 (their one backbone call with the losses, or a pass alone where the variant runs it
+alone), the rest of the loss, the backward pass (every pass's) and the optimizer update.
+
 ``--passes`` does the same for passes 2 and 3: in one backbone call that holds x once, as the
 trainer runs them (:meth:`UniLaDiR._continuation_and_diffusion`), or in two calls, one per pass,
 each with its own copy of x (the same losses and gradients, ``tests/test_model.py``).
@@ -28,6 +33,7 @@ each with its own copy of x (the same losses and gradients, ``tests/test_model.p
 from __future__ import annotations
 
 import argparse
+import collections
 import statistics
 import sys
 import time
@@ -56,6 +62,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="also compare with passes 2 and 3 in two backbone calls")
     ap.add_argument("--windows", type=int, default=5, help="alternating windows of --padding / --passes")
     ap.add_argument("--data", action="store_true", help="time the batch making alone (see above)")
+    ap.add_argument("--parts", action="store_true", help="also split the step into its phases")
     ap.add_argument("fields", nargs="*", help="t.FIELD=V, m.FIELD=V, r.FIELD=V")
     args = ap.parse_args(argv)
     task_kw, over, train_kw = parse_fields(args.fields)
@@ -98,6 +105,9 @@ def main(argv: list[str] | None = None) -> None:
     ms = (time.perf_counter() - t0) / args.steps * 1e3
     print(f"{args.task} {args.variant} {over or 'preset'}: {ms:.0f} ms/step, "
           f"tokens per pass {tokens} in packed rows of {rows} positions (batch {batch_size})")
+    if args.parts:
+        for name, ms in phases(model, opt, batches[5:]).items():
+            print(f"  {name}: {ms:.1f} ms a step")
     if args.padding:
         compare(cfg, batches, args.windows, {"padding skipped": None, "padding computed": with_padding})
     if args.passes:
@@ -118,6 +128,49 @@ def train_step(model: UniLaDiR, opt: torch.optim.Optimizer, batch) -> None:
     opt.zero_grad()
     loss.total.backward()
     opt.step()
+
+
+#: The model's methods :func:`phases` times, in the order ``UniLaDiR.loss`` calls them.
+PHASES = {"validate": "checking the batch", "encode": "pass 1", "_x_embeds": "embedding x",
+          "_continuation_and_diffusion": "passes 2 and 3", "_continuation": "pass 2 alone",
+          "_diffusion": "pass 3 alone"}
+
+
+def phases(model: UniLaDiR, opt: torch.optim.Optimizer, batches) -> dict[str, float]:
+    """Median milliseconds a step of each phase of :func:`train_step` over ``batches``: the
+    methods of :data:`PHASES` the loss calls (wrapped in timers on this model only), the rest
+    of the loss, the backward pass and the optimizer update."""
+    spent: dict[str, float] = collections.defaultdict(float)
+
+    def timed(method, label):
+        def run(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return method(*a, **k)
+            finally:
+                spent[label] += time.perf_counter() - t0
+        return run
+
+    for name, label in PHASES.items():
+        setattr(model, name, timed(getattr(model, name), label))   # shadows the method
+    steps = []
+    for b in batches:
+        spent.clear()
+        t0 = time.perf_counter()
+        loss = model.loss(b)
+        t1 = time.perf_counter()
+        opt.zero_grad()
+        loss.total.backward()
+        t2 = time.perf_counter()
+        opt.step()
+        t3 = time.perf_counter()
+        steps.append({**spent, "the rest of the loss": t1 - t0 - sum(spent.values()),
+                      "backward (every pass)": t2 - t1, "optimizer": t3 - t2})
+    for name in PHASES:
+        delattr(model, name)
+    names = [n for n in [*PHASES.values(), "the rest of the loss", "backward (every pass)", "optimizer"]
+             if any(n in s for s in steps)]
+    return {n: statistics.median(s.get(n, 0.0) for s in steps) * 1e3 for n in names}
 
 
 def with_padding(model: UniLaDiR) -> None:

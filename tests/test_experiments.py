@@ -138,6 +138,16 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert [re.fullmatch(r"pointer-chase batches 1..3 of 4, (.*): \d+\.\d ms a batch", x).group(1)
             for x in lines] == ["a task object", "a second task object of the same config"]
+    step_time.main(["--task", "pointer-chase", "--steps", "2", "--parts", "m.hidden_size=16"])
+    parts = re.findall(r"^  (.*): \d+\.\d ms a step$", capsys.readouterr().out, flags=re.M)
+    assert parts == ["checking the batch", "pass 1", "embedding x", "passes 2 and 3",
+                     "the rest of the loss", "backward (every pass)", "optimizer"]
+    task, cfg = step_time.configured("pointer-chase", "direct", {}, {"hidden_size": 16})
+    model = step_time.UniLaDiR(cfg)
+    opt = step_time.adamw(model.parameters(), 1e-3)
+    ms = step_time.phases(model, opt, [task.batch(0, 4, 0)])
+    assert "pass 2 alone" in ms and "passes 2 and 3" not in ms       # direct: no diffusion pass
+    assert not set(step_time.PHASES) & set(vars(model))               # the timers are taken off
     with pytest.raises(SystemExit, match="expected t.FIELD=V, m.FIELD=V or r.FIELD=V"):
         step_time.main(["x.grid=3"])
 
