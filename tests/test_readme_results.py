@@ -64,7 +64,7 @@ def test_the_timing_block_counts_runs_not_rows_and_judges_the_two_hours():
     for task in meta["plan"]["tasks"]:                  # aliases of one run are rows, not runs
         runs = {(r["run"], r["seed"]): r["train_seconds"] for r in rows if r["task"] == task}
         assert len(runs) < sum(r["task"] == task for r in rows)
-        assert f"Its {len(runs)} {task} runs trained for {sum(runs.values()):.0f} s in all" in text
+        assert f"of its {len(runs)} {task} runs sum to {sum(runs.values()):.0f} s" in text
     for wall, side in ((docs_gen.TWO_HOURS - 1, "within"), (docs_gen.TWO_HOURS + 1, "over")):
         meta["wall_seconds"] = wall
         assert f": {side} the two hours" in docs_gen.timing(results)

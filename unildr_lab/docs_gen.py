@@ -143,8 +143,9 @@ def timing(results: dict) -> str:
         secs = {(r["run"], r["seed"]): r["train_seconds"] for r in rows      # a run: many rows
                 if r["task"] == task and r.get("train_seconds") is not None}
         if secs:
-            out.append(f"Its {len(secs)} {task} runs trained for {sum(secs.values()):.0f} s in all "
-                       f"({min(secs.values()):.0f}-{max(secs.values()):.0f} s each, `train_seconds`).")
+            lo, hi = min(secs.values()), max(secs.values())
+            out.append(f"The `train_seconds` of its {len(secs)} {task} runs sum to "
+                       f"{sum(secs.values()):.0f} s ({lo:.0f}-{hi:.0f} s each).")
     return " ".join(out) + "\n"
 
 
@@ -199,10 +200,10 @@ def targets(root: Path = ROOT) -> dict[Path, dict[str, str]]:
     out: dict[Path, dict[str, str]] = {}
     results = root / RESULTS_JSON
     if results.exists():
-        table = headline_table(json.loads(results.read_text()))
+        stored = json.loads(results.read_text())
+        table = headline_table(stored)
         out[root / "README.md"] = {"results": table}
-        out[root / "docs" / "results.md"] = {"results": _rel_links(table, 1),
-                                              "timing": timing(json.loads(results.read_text()))}
+        out[root / "docs" / "results.md"] = {"results": _rel_links(table, 1), "timing": timing(stored)}
     tabletop = root / TABLETOP_JSON
     if tabletop.exists():
         stored = json.loads(tabletop.read_text())
