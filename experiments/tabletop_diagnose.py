@@ -43,7 +43,6 @@ from unildr_lab.tasks.tabletop.expert import imagined_hops, run_expert
 from unildr_lab.tasks.tabletop.families import relay_path
 from unildr_lab.tasks.tabletop.scene import PAD_SIZE
 from unildr_lab.tasks.tabletop.sim import TabletopEnv
-from unildr_lab.tasks.tabletop.task import _features
 
 
 def _xy_error(task, actions: torch.Tensor, ex) -> np.ndarray:
@@ -92,9 +91,7 @@ def hop_blocks(model, task, n: int, data_seed: int, train: bool = False) -> None
                     e = task.encode(task.observe_hop(s, d.seed))
                     steps = list(ex.steps)
                     for i, m in enumerate(hm):
-                        f = _features(e, m)
-                        f = task.ground(f, d.instruction) if m == "pointcloud" else f
-                        steps[j * len(hm) + i] = Step(m, f)
+                        steps[j * len(hm) + i] = Step(m, task.step_features(e, m, d.instruction))
                     cands.append(model.encode([Example(ex.inputs, steps, ex.output, ex.meta)])[0][k])
                 cands = torch.stack(cands).flatten(1)                          # (P, Q * d)
                 noise = torch.randn(1, cfg.n_query, cfg.d_latent, generator=g) * cfg.latent_temperature

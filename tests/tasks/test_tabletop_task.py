@@ -167,10 +167,12 @@ def test_standardised_features_have_unit_variance_and_stay_fixed(task):
         other = again.standardisers[m]
         assert torch.equal(n.mean, other.mean) and torch.equal(n.scale, other.scale)
     batch = task.batch(0, 64, seed=0)
+    tokens = Tabletop(**TINY_TASK, step_cloud="objects").batch(0, 64, seed=0)   # the cloud's every token
     for m, lo in (("state", 0.5), ("pointcloud", 0.3), ("image", 0.5)):   # cloud: constant codes
-        v = torch.stack([keyframe_step(ex, m).gt for ex in batch]).var(0).mean()
+        v = torch.stack([keyframe_step(ex, m).gt for ex in (tokens if m == "pointcloud" else batch)]
+                        ).var(0).mean()
         assert lo < v < 2.5, m
-    raw = Tabletop(**TINY_TASK, standardise=False)
+    raw = Tabletop(**TINY_TASK, standardise=False, step_cloud="objects")
     v_raw = torch.stack([keyframe_step(ex, "pointcloud").gt for ex in raw.batch(0, 64, seed=0)]).var(0).mean()
     assert v_raw < 0.2
     scene = TabletopEnv().reset(2, "stack")
@@ -508,7 +510,7 @@ def test_x_reads_the_instructions_content_words_unless_told_all(task):
 def test_pointcloud_teacher_steps_carry_the_instructions_flags(task):
     """Every point-cloud step (hop and keyframe) is the encoded frame grounded with the demo's
     instruction: the flags of x's cloud, after the frame's own tokens; widths are feature_dims'."""
-    both = Tabletop(**TINY_TASK, hop_modalities=("state", "pointcloud"))
+    both = Tabletop(**TINY_TASK, hop_modalities=("state", "pointcloud"), step_cloud="objects")
     demos = make_demos("relay", 2, seed=0) + make_demos("pick_place", 1, seed=0)
     for demo in demos:
         flags = role_flags(demo.scenes[0])
@@ -528,6 +530,7 @@ def test_pointcloud_teacher_steps_carry_the_instructions_flags(task):
                 if piece.modality != "text":
                     assert piece.data.shape[1] == both.feature_dims[piece.modality]
             assert all(s.features.shape[1] == both.feature_dims[s.modality] for s in ex.steps)
+    task = Tabletop(**TINY_TASK, step_cloud="objects")
     for ex in task.batch(0, 24, seed=3):                            # the memoised training path too
         demo = next(d for d in task.demos if d.seed == ex.meta["seed"] and d.family == ex.meta["family"])
         flags = role_flags(demo.scenes[0])
@@ -536,8 +539,32 @@ def test_pointcloud_teacher_steps_carry_the_instructions_flags(task):
                    for c in clouds)
 
 
+def test_pooled_cloud_steps_are_the_mean_of_the_grounded_tokens(task):
+    """``step_cloud="pooled"`` (default): every point-cloud teacher step (keyframe and hop) is one
+    token, the mean of the grounded tokens the ``"objects"`` setting keeps; x's cloud keeps every
+    token; the other steps and x are the same either way, in fresh examples and training batches."""
+    assert task.cfg.step_cloud == "pooled"
+    hm = ("state", "pointcloud")
+    pooled, objects = (Tabletop(**TINY_TASK, hop_modalities=hm, step_cloud=c) for c in ("pooled", "objects"))
+    demos = make_demos("relay", 2, seed=0) + make_demos("stack", 1, seed=0)
+    pairs = [(pooled.example_from_demo(d, 0, 1, 0), objects.example_from_demo(d, 0, 1, 0)) for d in demos]
+    pairs += list(zip(pooled.batch(2, 16, seed=1), objects.batch(2, 16, seed=1), strict=True))
+    for p, o in pairs:
+        assert [s.modality for s in p.steps] == [s.modality for s in o.steps]
+        assert all(torch.equal(a.data, b.data) for a, b in zip(p.inputs, o.inputs, strict=True))
+        assert p.inputs[2].data.shape[0] == pooled.cloud_encoder.n_tokens
+        for a, b in zip(p.steps, o.steps, strict=True):
+            if a.modality == "pointcloud":
+                assert a.features.shape == (1, pooled.feature_dims["pointcloud"])
+                assert torch.equal(a.features, b.features.mean(0, keepdim=True))
+            else:
+                assert torch.equal(a.features, b.features)
+    with pytest.raises(ValueError, match="step_cloud must be one of"):
+        Tabletop(**TINY_TASK, step_cloud="mean")
+
+
 def test_an_ungrounded_cloud_encoder_leaves_the_tokens_as_they_are():
-    colour = Tabletop(**TINY_TASK, cloud_encoder="palette-colour")
+    colour = Tabletop(**TINY_TASK, cloud_encoder="palette-colour", step_cloud="objects")
     assert not colour.grounded and colour.feature_dims["pointcloud"] == colour.cloud_encoder.width
     assert not Tabletop(**TINY_TASK, cloud_encoder="random", standardise=False).grounded
     demo = make_demos("relay", 1, seed=0)[0]
@@ -585,7 +612,7 @@ def test_relay_examples_think_through_every_hop_until_the_release(task):
     with the block over that hop's pad, ``hop_modalities``), then the next real keyframe's
     steps; from the release on, and in every other family, only the keyframe's."""
     order, hop = list(task.cfg.step_order), list(task.cfg.hop_modalities)
-    both = Tabletop(**TINY_TASK, hop_modalities=("state", "pointcloud"))
+    both = Tabletop(**TINY_TASK, hop_modalities=("state", "pointcloud"), step_cloud="objects")
     demos = make_demos("relay", 3, seed=0)
     assert sorted(d.scenes[0].hops for d in demos) == list(range(1, task.sim_config.relay_hops + 1))
     for demo in demos:

@@ -21,6 +21,7 @@ _DEMO_SEED_STRIDE = 1_000_003                       # demo_scene_seed: seed * st
 OBSERVATIONS = ("reasoning", "decision")
 INSTRUCTION_WORDS = ("content", "all")
 HOP_VIEWS = ("local", "table")
+STEP_CLOUDS = ("pooled", "objects")
 CLOUD_ENCODERS = ("palette", "palette-colour", "palette-objects", "random")
 
 
@@ -54,6 +55,13 @@ class TabletopTaskConfig:
                        state comes first: it carries the subgoal pose the action stream needs,
                        and as z_1 it is generated from x alone, before any generated block
                        could have drifted.
+    step_cloud:        a point-cloud teacher step (the keyframe's, and a hop's where
+                       ``hop_modalities`` has one) as "pooled" (default: one token, the mean of
+                       the cloud's tokens, as an image step is one token) or "objects" (every
+                       token, as ``x`` reads the cloud). Between ``x`` and a keyframe only the
+                       carried block and the gripper move, so the mean still says where they
+                       went, given the scene in ``x``; and every pass that reads the step
+                       reads one token instead of the cloud's N_pc.
     hop_modalities:    modalities of each imagined ``relay`` hop keyframe's teacher steps
                        (the block carried over the pad that look-up reads; the steps come
                        before the next real keyframe's, while the block is not yet released).
@@ -111,6 +119,7 @@ class TabletopTaskConfig:
     cloud_width: int = 48
     encoder_seed: int = 1234
     step_order: tuple[str, ...] = ("state", "pointcloud", "image")
+    step_cloud: str = "pooled"
     hop_modalities: tuple[str, ...] = ("state",)
     hop_view: str = "local"
     instruction_words: str = "content"
@@ -135,6 +144,8 @@ class TabletopTaskConfig:
                 or len(set(self.hop_modalities)) != len(self.hop_modalities):
             raise ValueError(f"hop_modalities must be distinct modalities among image, pointcloud and "
                              f"state, got {self.hop_modalities}")
+        if self.step_cloud not in STEP_CLOUDS:
+            raise ValueError(f"step_cloud must be one of {STEP_CLOUDS}, got {self.step_cloud!r}")
         if self.hop_view not in HOP_VIEWS:
             raise ValueError(f"hop_view must be one of {HOP_VIEWS}, got {self.hop_view!r}")
         if sorted(self.step_order) != ["image", "pointcloud", "state"]:

@@ -8,7 +8,7 @@ tau0::
     x     = [instruction; image(tau0) (N_img, F_img); cloud(tau0) (N_pc, F_pc); state(tau0) (1, 8)]
     s_1.. = Step(m, hop_j(m))  for each relay hop j, m in hop_modalities   # imagined keyframes
     s     = Step("state",      state(k))      # the next keyframe, as the frozen encoders see it
-    s     = Step("pointcloud", cloud(k))
+    s     = Step("pointcloud", cloud(k))      # pooled to one token (step_cloud)
     s     = Step("image",      image(k))      # (order: TabletopTaskConfig.step_order)
     y     = Piece("action", pose[tau : tau + H])  # (H, 7) target poses, normalised
     output_context = [Piece("state", state(tau))]   # what the action stream reads at tau
@@ -167,6 +167,16 @@ class Tabletop:
             self._flags[instruction] = flags
         return torch.cat((cloud, self._flags[instruction]), dim=1)
 
+    def step_features(self, e: Encoded, modality: str, instruction: str) -> Tensor:
+        """A teacher step's features: modality ``modality`` of the encoded frame ``e``, a point
+        cloud grounded in ``instruction`` and, with ``step_cloud="pooled"``, pooled to one
+        token (the mean of its tokens, (1, F))."""
+        f = _features(e, modality)
+        if modality != "pointcloud":
+            return f
+        f = self.ground(f, instruction)
+        return f.mean(0, keepdim=True) if self.cfg.step_cloud == "pooled" else f
+
     def max_steps(self, family: str) -> int:
         return self.cfg.max_steps[self.cfg.families.index(family)]
 
@@ -297,8 +307,7 @@ class Tabletop:
         steps = []
 
         def feats(e: Encoded, m: str) -> Tensor:
-            f = _features(e, m)
-            return self.ground(f, demo.instruction) if m == "pointcloud" else f
+            return self.step_features(e, m, demo.instruction)
 
         if demo.family == "relay" and tau0 < demo.keyframes[demo.keyframe_names.index("release")]:
             for e_h in (self.hop_frames(demo) if hops is None else hops):
