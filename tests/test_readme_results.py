@@ -10,6 +10,8 @@ import json
 import pytest
 
 from unildr_lab import docs_gen
+from unildr_lab.analyses import parts
+from unildr_lab.tasks import TOYS
 
 ROOT = docs_gen.ROOT
 
@@ -60,14 +62,28 @@ def test_the_timing_block_counts_runs_not_rows_and_judges_the_two_hours():
     results = json.loads((ROOT / "figures" / "results.json").read_text())
     meta, rows = results["meta"], results["rows"]
     text = docs_gen.timing(results)
-    assert f"took {meta['wall_seconds']:.0f} s" in text
+    assert all(f"took {m['wall_seconds']:.0f} s" in text for m in parts(meta))
     for task in meta["plan"]["tasks"]:                  # aliases of one run are rows, not runs
         runs = {(r["run"], r["seed"]): r["train_seconds"] for r in rows if r["task"] == task}
         assert len(runs) < sum(r["task"] == task for r in rows)
         assert f"of its {len(runs)} {task} runs sum to {sum(runs.values()):.0f} s" in text
+
+    def one(tasks, wall, trained, total):
+        plan = {**meta["plan"], "tasks": tasks}
+        return {"command": "unildr-lab reproduce", "commit": "abc", "wall_seconds": wall,
+                "runs_trained": trained, "runs_total": total, "plan": plan}
+
+    whole = list(TOYS)
     for wall, side in ((docs_gen.TWO_HOURS - 1, "within"), (docs_gen.TWO_HOURS + 1, "over")):
-        meta["wall_seconds"] = wall
-        assert f": {side} the two hours" in docs_gen.timing(results)
+        text = docs_gen.timing({"rows": rows, "meta": one(whole, wall, 63, 63)})
+        assert f": {side} the two hours" in text
+    # a part of the plan, or an invocation that read its runs, is never judged against the bar
+    merged = {"rows": rows, "meta": {**one(whole, 3000.0, 36, 63),
+                                     "parts": [one(whole[:1], 60.0, 0, 27), one(whole[1:], 2940.0, 36, 36)]}}
+    text = docs_gen.timing(merged)
+    assert "the two hours" in text and "within the two hours" not in text and "over the two" not in text
+    assert f"It read {whole[0]} alone" in text and f"It covered {whole[1]} alone" in text
+    assert "training 0 of its 27 runs (it read the others from its runs folder)" in text
 
 
 def test_missing_markers_are_named():

@@ -37,6 +37,7 @@ import sys
 from pathlib import Path
 
 from .analyses import ANALYSES, COUNT_WORD, METRIC, parts, summarise, verdict
+from .tasks import TOYS
 from .variants import INTERVENTIONS, VARIANTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -127,18 +128,27 @@ TWO_HOURS = 7200.0      # the issue's bar for the whole plan on the kit's 2-core
 
 
 def timing(results: dict) -> str:
-    """What the stored invocation(s) took: wall time against the two-hour bar, then per task the
-    runs' ``train_seconds`` (their range and sum), from a stored ``results.json``."""
+    """What the stored invocation(s) took: wall time, judged against the two-hour bar only for an
+    invocation that trained the whole plan (every toy, every run); then per task the runs'
+    ``train_seconds`` (their range and sum), from a stored ``results.json``."""
     rows, meta = results["rows"], results["meta"]
     out = []
     for m in parts(meta):
-        wall = m["wall_seconds"]
-        side = "within" if wall <= TWO_HOURS else "over"
-        trained = (f", training {m['runs_trained']} of its {m['runs_total']} runs"
-                   if m.get("runs_total") is not None else "")
-        out.append(f"`{m.get('command', 'unildr-lab reproduce')}` at commit `{m['commit']}` took "
-                   f"{wall:.0f} s ({wall / 3600:.2f} hours, `meta.wall_seconds`){trained}: "
-                   f"{side} the two hours ({TWO_HOURS:.0f} s).")
+        wall, tasks = m["wall_seconds"], m["plan"]["tasks"]
+        trained, read = "", False
+        if m.get("runs_total") is not None:
+            read = m["runs_trained"] < m["runs_total"]
+            trained = f", training {m['runs_trained']} of its {m['runs_total']} runs" + (
+                " (it read the others from its runs folder)" if read else "")
+        head = (f"`{m.get('command', 'unildr-lab reproduce')}` at commit `{m['commit']}` took "
+                f"{wall:.0f} s ({wall / 3600:.2f} hours, `meta.wall_seconds`){trained}")
+        if set(tasks) >= set(TOYS) and not read:
+            side = "within" if wall <= TWO_HOURS else "over"
+            out.append(f"{head}: {side} the two hours ({TWO_HOURS:.0f} s).")
+        else:
+            out.append(f"{head}. It {'read' if read and not m['runs_trained'] else 'covered'} "
+                       f"{' and '.join(tasks)} alone, so its time is not the whole plan's, which "
+                       f"the two hours ({TWO_HOURS:.0f} s) are for.")
     for task in meta["plan"]["tasks"]:
         secs = {(r["run"], r["seed"]): r["train_seconds"] for r in rows      # a run: many rows
                 if r["task"] == task and r.get("train_seconds") is not None}
