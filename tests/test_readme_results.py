@@ -83,7 +83,10 @@ def test_the_timing_block_counts_runs_not_rows_and_judges_the_two_hours():
     text = docs_gen.timing(merged)
     assert "the two hours" in text and "within the two hours" not in text and "over the two" not in text
     assert f"It read {whole[0]} alone" in text and f"It covered {whole[1]} alone" in text
-    assert "training 0 of its 27 runs (it read the others from its runs folder)" in text
+    assert "training 0 of its 27 runs (it read them all from its runs folder)" in text
+    resumed = docs_gen.timing({"rows": rows, "meta": one(whole, 3000.0, 40, 63)})
+    assert "training 40 of its 63 runs (it read the others from its runs folder)" in resumed
+    assert "It read runs it did not train" in resumed and "within the two hours" not in resumed
 
 
 def test_missing_markers_are_named():

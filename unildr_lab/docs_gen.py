@@ -138,17 +138,20 @@ def timing(results: dict) -> str:
         trained, read = "", False
         if m.get("runs_total") is not None:
             read = m["runs_trained"] < m["runs_total"]
+            others = "them all" if not m["runs_trained"] else "the others"
             trained = f", training {m['runs_trained']} of its {m['runs_total']} runs" + (
-                " (it read the others from its runs folder)" if read else "")
+                f" (it read {others} from its runs folder)" if read else "")
         head = (f"`{m.get('command', 'unildr-lab reproduce')}` at commit `{m['commit']}` took "
                 f"{wall:.0f} s ({wall / 3600:.2f} hours, `meta.wall_seconds`){trained}")
-        if set(tasks) >= set(TOYS) and not read:
+        whole = set(tasks) >= set(TOYS)
+        if whole and not read:
             side = "within" if wall <= TWO_HOURS else "over"
             out.append(f"{head}: {side} the two hours ({TWO_HOURS:.0f} s).")
-        else:
-            out.append(f"{head}. It {'read' if read and not m['runs_trained'] else 'covered'} "
-                       f"{' and '.join(tasks)} alone, so its time is not the whole plan's, which "
-                       f"the two hours ({TWO_HOURS:.0f} s) are for.")
+            continue
+        verb = "read" if read and not m["runs_trained"] else "covered"
+        why = f"It {verb} {' and '.join(tasks)} alone" if not whole else "It read runs it did not train"
+        out.append(f"{head}. {why}, so its time is not the whole plan's, which the two hours "
+                   f"({TWO_HOURS:.0f} s) are for.")
     for task in meta["plan"]["tasks"]:
         secs = {(r["run"], r["seed"]): r["train_seconds"] for r in rows      # a run: many rows
                 if r["task"] == task and r.get("train_seconds") is not None}
