@@ -374,3 +374,19 @@ def test_a_tabletop_run_trains_on_the_observation_time_of_its_policy(tmp_path, v
     assert cfg["task_config"]["observation"] == observation
     _, loaded, _ = runs.load_run(tmp_path)
     assert loaded.cfg.observation == observation
+
+
+def test_a_field_added_later_is_compared_with_the_value_older_runs_had():
+    # a config.json written before a field existed is not "anything goes" for that field: older
+    # runs all trained with ADDED_FIELDS' value, so a run with another value is a difference
+    from unildr_lab.train import ADDED_FIELDS, run_config_diffs
+
+    (key, fields), = ADDED_FIELDS.items()
+    name, before = next(iter(fields.items()))
+    old_run = {key: {"relay_hops": 3}}
+    assert run_config_diffs(old_run, {key: {"relay_hops": 3, name: before}}) == []
+    want = [f"{key}.{name}: {before!r} -> [500, 500]"]
+    assert run_config_diffs(old_run, {key: {"relay_hops": 3, name: [500, 500]}}) == want
+    staged = {key: {"relay_hops": 3, name: [500, 500]}}
+    assert run_config_diffs(staged, staged) == []
+    assert run_config_diffs(old_run, {key: {"relay_hops": 3, "another_new_field": 1}}) == []

@@ -53,6 +53,9 @@ class TrainConfig:
 NOT_TRAJECTORY = {"eval_every", "ckpt_every", "log_every", "progress"}
 NOT_TRAINED = {"janus_path", "ode_steps", "ode_method", "latent_temperature", "action_steps",
                "action_temperature"}
+#: Fields a run's ``config.json`` records only since they were added, with the value that every run
+#: written before them trained with: a folder without one is that value, not "unrecorded".
+ADDED_FIELDS = {"task_config": {"relay_curriculum": []}}
 #: What a trained run may be evaluated with instead (``evaluate --set``, :func:`.runs.load_run`):
 #: the inference settings among those fields (the same weights, sampled another way).
 INFERENCE_SETTINGS = tuple(sorted(NOT_TRAINED - {"janus_path"}))
@@ -73,13 +76,15 @@ def run_config_diffs(saved: dict, current: dict) -> list[str]:
     ``current`` describes. Another seed, schedule, batch size, task, variant or trained model
     field would continue (or have given) a different trajectory; fields that do not change the
     weights (``NOT_TRAJECTORY``, ``NOT_TRAINED``) are not compared, and only what both record is
-    (a field added since the checkpoint was written is not a difference)."""
+    (a field added since the checkpoint was written is not a difference, unless ``ADDED_FIELDS``
+    gives the value it had before and the run differs from it)."""
     current = json.loads(json.dumps(current))
     skip = {"train": NOT_TRAJECTORY, "model": NOT_TRAINED}
     diffs = []
     for key in sorted(saved.keys() & current.keys() - {"step"}):
         old, new = saved[key], current[key]
         if isinstance(old, dict) and isinstance(new, dict):
+            old = {**ADDED_FIELDS.get(key, {}), **old}
             diffs += [f"{key}.{k}: {old[k]!r} -> {new[k]!r}" for k in sorted(old.keys() & new.keys())
                       if k not in skip.get(key, ()) and old[k] != new[k]]
         elif old != new:

@@ -117,6 +117,33 @@ def test_the_hop_mix_is_a_task_knob():
             TabletopTaskConfig(relay_hop_weights=bad)
 
 
+def test_the_relay_curriculum_adds_one_hop_count_per_stage():
+    # relays of 2 and 3 hops are drawn from their curriculum steps on; once every hop count is
+    # in, the batches are those of the task without a curriculum, draw for draw
+    kw = {**TINY_TASK, "families": ("relay",), "max_steps": (6,), "demos_per_family": 9}
+    plain, staged = Tabletop(**kw), Tabletop(**kw, relay_curriculum=(5, 10))
+    assert sorted({d.scenes[0].hops for d in plain.demos}) == [1, 2, 3]
+    assert [staged.cfg.relay_hops_at(s) for s in (0, 4, 5, 9, 10, 10_000)] == [1, 1, 2, 2, 3, 3]
+    assert plain.cfg.relay_hops_at(0) == 3
+    for step in range(15):
+        hops = {ex.meta["hops"] for ex in staged.batch(step, 16, seed=0)}
+        assert max(hops) <= staged.cfg.relay_hops_at(step)
+        if step < 5:
+            assert hops == {1}
+    assert {ex.meta["hops"] for s in range(10, 15) for ex in staged.batch(s, 16, seed=0)} == {1, 2, 3}
+    for step in (10, 14):
+        a, b = plain.batch(step, 8, seed=3), staged.batch(step, 8, seed=3)
+        assert [(e.meta["seed"], e.meta["tau0"], e.meta["ratio"]) for e in a] == \
+            [(e.meta["seed"], e.meta["tau0"], e.meta["ratio"]) for e in b]
+        assert all(torch.equal(x.output.data, y.output.data) for x, y in zip(a, b, strict=True))
+    held = TabletopEnv(staged.sim_config)                        # held-out relays keep every count
+    assert {held.reset(s, "relay").hops for s in staged.eval_episodes(30, 0)[0]} == {1, 2, 3}
+    assert Tabletop(**kw, relay_curriculum=[4, 4]).cfg.relay_hops_at(4) == 3 == plain.cfg.relay_hops_at(0)
+    for bad in ((5,), (5, 10, 15), (10, 5), (-1, 5), (1.5, 2), (True, 2)):
+        with pytest.raises(ValueError, match="relay_curriculum"):
+            TabletopTaskConfig(relay_curriculum=bad)
+
+
 def test_demos_per_family_takes_one_count_per_family():
     task = Tabletop(**{**TINY_TASK, "demos_per_family": [1, 2, 3]})
     assert task.cfg.demos_per_family == (1, 2, 3) and task.cfg.demos("relay") == 3

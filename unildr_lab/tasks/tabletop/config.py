@@ -99,6 +99,15 @@ class TabletopTaskConfig:
                        held-out scenes and the chain's ``max_blocks`` all follow them).
     relay_hop_weights: the share of each hop count 1..``relay_hops`` among relay scenes, training
                        and held-out alike (normalised; default None: uniform).
+    relay_curriculum:  the training step from which relays of 2, 3, ... hops are drawn, one per
+                       hop count above 1 (non-decreasing; empty, the default: every hop count
+                       from the first step). ``(1000, 2000)`` draws 1-hop relays alone for 1000
+                       steps, then up to 2 hops, then all; ``(1000, 1000)`` 1-hop alone, then
+                       all. Held-out relays are always of 1..``relay_hops`` hops, and both
+                       policies train on the same schedule. A trial knob, off in the preset: it
+                       asks whether ``direct``, which misses even the 1-hop relays it places when
+                       trained on them alone, keeps them if the deeper ones come later, and what
+                       that costs the latent policy (docs/tabletop.md has the answer).
     family_weights:    share of each family in a training batch (same order; normalised;
                        default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
                        the others' share: its look-ups are keyed by computed
@@ -134,6 +143,7 @@ class TabletopTaskConfig:
     relay_hops: int = 3
     relay_pads: int = 5
     relay_hop_weights: tuple[float, ...] | None = None
+    relay_curriculum: tuple[int, ...] = ()
     family_weights: tuple[float, ...] | None = None
 
     def __post_init__(self):
@@ -194,6 +204,11 @@ class TabletopTaskConfig:
         if any(isinstance(v, bool) or not isinstance(v, int) for v in (self.relay_hops, self.relay_pads)):
             raise ValueError(f"relay_hops and relay_pads must be ints, got {self.relay_hops!r}, "
                              f"{self.relay_pads!r}")
+        self.relay_curriculum = c = tuple(self.relay_curriculum)
+        steps_ok = all(not isinstance(v, bool) and isinstance(v, int) and v >= 0 for v in c)
+        if c and (len(c) != self.relay_hops - 1 or not steps_ok or list(c) != sorted(c)):
+            raise ValueError(f"relay_curriculum must be empty or {self.relay_hops - 1} non-decreasing "
+                             f"training steps (one per hop count 2..{self.relay_hops}), got {c!r}")
         if self.relay_hop_weights is not None:
             self.relay_hop_weights = TabletopConfig(
                 relay_hops=self.relay_hops, relay_pads=self.relay_pads,
@@ -216,6 +231,12 @@ class TabletopTaskConfig:
             raise ValueError(f"image_size={self.image_size} must be a multiple of patch={self.patch}")
         if self.cloud_points < 16:
             raise ValueError(f"cloud_points must be >= 16, got {self.cloud_points}")
+
+    def relay_hops_at(self, step: int) -> int:
+        """The most look-ups a relay of training batch ``step`` asks: 1 plus the hop counts above
+        1 whose ``relay_curriculum`` step it has reached (``relay_hops`` without a curriculum)."""
+        c = self.relay_curriculum
+        return 1 + sum(step >= s for s in c) if c else self.relay_hops
 
     def demos(self, family: str) -> int:
         """The number of expert demos of ``family`` (``demos_per_family``, or its entry)."""

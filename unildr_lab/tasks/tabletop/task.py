@@ -321,14 +321,17 @@ class Tabletop:
 
     def batch(self, step: int, batch_size: int, seed: int) -> list[Example]:
         """Training batch number ``step``: a family per example by ``cfg.family_weights``,
-        then a (demo, tau0) pair uniform over that family's demo steps, a ratio from
+        then a (demo, tau0) pair uniform over that family's demo steps (relays of at most
+        :meth:`.TabletopTaskConfig.relay_hops_at` hops), a ratio from
         ``cfg.ratios`` and delta in [0, r); a pure function of (seed, step)."""
         data = self.data
         demos = data.demos
         rng = np.random.default_rng((TRAIN_STREAM, seed, step))
-        w = np.array(self.cfg.family_weights) * np.array([len(r) > 0 for r in data.by_family])
+        h = self.cfg.relay_hops_at(step)
+        pools = [data.family_rows(f, h) for f in range(len(data.by_family))]
+        w = np.array(self.cfg.family_weights) * np.array([len(r) > 0 for r in pools])
         fams = rng.choice(len(w), size=batch_size, p=w / w.sum())                       # (B,)
-        rows = data.pairs[[r[rng.integers(len(r))] for r in (data.by_family[f] for f in fams)]]
+        rows = data.pairs[[r[rng.integers(len(r))] for r in (pools[f] for f in fams)]]
         out = []
         for d, tau0 in rows.tolist():
             r = int(rng.choice(self.cfg.ratios))

@@ -87,6 +87,8 @@ class TrainingData:
                               dtype=np.int64)                                        # (P, 2)
         fam = np.array([c.families.index(self.demos[d].family) for d in self.pairs[:, 0]])
         self.by_family = [np.flatnonzero(fam == f) for f in range(len(c.families))]  # rows per family
+        self.row_hops = np.array([self.demos[d].scenes[0].hops for d in self.pairs[:, 0]])  # (P,) 0 off relay
+        self._rows: dict[tuple[int, int], np.ndarray] = {}
         self.memo: dict[tuple, object] = {}
         self.n_frames = sum(len(d.scenes) for d in self.demos)
         self._encoded_here = 0
@@ -99,6 +101,14 @@ class TrainingData:
     @classmethod
     def of(cls, task, key: tuple) -> TrainingData:
         return latest(_SHARED, key, lambda: cls(task, key), _SHARED_KEEP)
+
+    def family_rows(self, f: int, max_hops: int) -> np.ndarray:
+        """Rows of ``pairs`` of family ``f`` whose scene asks at most ``max_hops`` look-ups
+        (every row of a family without look-ups)."""
+        if (f, max_hops) not in self._rows:
+            rows = self.by_family[f]
+            self._rows[f, max_hops] = rows[self.row_hops[rows] <= max_hops]
+        return self._rows[f, max_hops]
 
     # --- the memo ------------------------------------------------------------------------
     def get(self, d: int, what, make):
