@@ -59,7 +59,7 @@ def _share(err: np.ndarray) -> str:
 def _first_frames(task, family: str, n: int, data_seed: int, train: bool = False):
     """Examples at tau0 = 0 of the first ``n`` successful held-out expert demos of ``family``
     (``train``: of the training demos' scenes, reset seeds as :func:`.expert.make_demos`)."""
-    env, demos, i = TabletopEnv(task.sim_config), [], 0
+    env, demos, i = TabletopEnv(task.sim_config if train else task.eval_sim_config), [], 0
     limit = min(10 * n, task.cfg.demos(family)) if train else 10 * n
     while len(demos) < n and i < limit:
         seed = demo_scene_seed(task.cfg.demo_seed, i) if train else eval_scene_seed(data_seed, i)

@@ -2,7 +2,7 @@
 
 import json
 from collections import Counter
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -12,6 +12,7 @@ from unildr_lab.chain import validate_example
 from unildr_lab.interventions import INTERVENTIONS
 from unildr_lab.model import UniLaDiR
 from unildr_lab.runs import load_run, model_config, train
+from unildr_lab.seeds import HELD_OUT_SEED
 from unildr_lab.tasks import get_task
 from unildr_lab.tasks.tabletop import (
     FAMILIES,
@@ -97,8 +98,8 @@ def test_the_hop_count_is_a_task_knob():
 
 
 def test_the_hop_mix_is_a_task_knob():
-    # relay_hop_weights sets each hop count's share of the relay scenes, training and held-out
-    # alike (None: uniform)
+    # relay_hop_weights sets each hop count's share of the training relays (None: uniform);
+    # held-out relays stay uniform whatever the mix
     env = TabletopEnv()
     hops = [env.reset(s, "relay").hops for s in range(600)]
     assert 150 < hops.count(1) < 250 and 150 < hops.count(3) < 250          # about a third each
@@ -112,6 +113,12 @@ def test_the_hop_mix_is_a_task_knob():
     assert task.cfg.relay_hop_weights == (0.0, 0.0, 1.0) and task.sim_config.relay_hop_weights == (0, 0, 1)
     assert {d.scenes[0].hops for d in task.demos} == {3}
     assert get_task("tabletop", **asdict(task.cfg)).sim_config == task.sim_config
+    assert task.eval_sim_config == replace(task.sim_config, relay_hop_weights=None)
+    held = TabletopEnv(task.eval_sim_config)
+    assert {held.reset(eval_scene_seed(HELD_OUT_SEED, i), "relay").hops for i in range(60)} == {1, 2, 3}
+    assert {e.meta["hops"] for e in task.sample(6, HELD_OUT_SEED)} != {3}    # losses' examples too
+    episodes = task.evaluate(tiny_model(task, "direct"), n=9, data_seed=HELD_OUT_SEED, timing=False)
+    assert sorted(episodes["n_by_hops"]) != ["3"]                          # rollouts too
     for bad in ((1, 1), (1, -1, 1), (0, 0, 0), (1, float("nan"), 1)):
         with pytest.raises(ValueError, match="relay_hop_weights"):
             TabletopTaskConfig(relay_hop_weights=bad)

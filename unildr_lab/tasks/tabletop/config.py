@@ -97,8 +97,10 @@ class TabletopTaskConfig:
                        ``1..relay_hops`` over scenes of ``relay_pads`` pads (the simulator's
                        :class:`.sim.TabletopConfig`, whose defaults these are; training demos,
                        held-out scenes and the chain's ``max_blocks`` all follow them).
-    relay_hop_weights: the share of each hop count 1..``relay_hops`` among relay scenes, training
-                       and held-out alike (normalised; default None: uniform).
+    relay_hop_weights: the share of each hop count 1..``relay_hops`` among the training relay
+                       demos (normalised; default None: uniform). Held-out relays stay uniform
+                       (``Tabletop.eval_sim_config``), so relay success, and each hop count's
+                       number of rollouts, mean the same under every mix.
     relay_curriculum:  the training step from which relays of 2, 3, ... hops are drawn, one per
                        hop count above 1 (non-decreasing; empty, the default: every hop count
                        from the first step). ``(1000, 2000)`` draws 1-hop relays alone for 1000

@@ -165,7 +165,7 @@ def rollout(model, task, seeds: list[int], families: list[str], intervention: st
     model.eval()
     every = task.cfg.reason_every if reason_every is None else reason_every
     policy = Policy(model, task, intervention, every, generator, seed)
-    envs = [TabletopEnv(task.sim_config) for _ in seeds]
+    envs = [TabletopEnv(task.eval_sim_config) for _ in seeds]
     scenes = [env.reset(int(s), f) for env, s, f in zip(envs, seeds, families, strict=True)]
     eps = [Episode(int(s), f, instruction(sc), sc.hops)
            for s, f, sc in zip(seeds, families, scenes, strict=True)]
@@ -236,7 +236,7 @@ def control_rate(model, task, seed: int = 0, warmup: int = 20, decisions: int = 
     gen = torch.Generator().manual_seed(seed)
     policy = Policy(model, task, intervention, every, gen, seed)
     seeds, fams = task.eval_episodes(64, seed)
-    ep, env, scene, steps = -1, TabletopEnv(task.sim_config), None, 0
+    ep, env, scene, steps = -1, TabletopEnv(task.eval_sim_config), None, 0
     timed, updates = 0.0, 0
     for i in range(warmup + decisions):
         if scene is None or success(scene) or steps >= task.max_steps(fams[ep % len(fams)]):

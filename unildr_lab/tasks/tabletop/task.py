@@ -39,7 +39,7 @@ features, the close-up hop keyframes, the presets): ``docs/tabletop.md``.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import torch
@@ -102,7 +102,9 @@ class Tabletop:
         else:
             self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
         self.sim_config = TabletopConfig(relay_hops=c.relay_hops, relay_pads=c.relay_pads,
-                                         relay_hop_weights=c.relay_hop_weights)
+                                         relay_hop_weights=c.relay_hop_weights)   # training demos
+        # held-out scenes: every hop count alike, so relay success means the same under any mix
+        self.eval_sim_config = replace(self.sim_config, relay_hop_weights=None)
         self._scale = torch.tensor(c.action_scale)                        # (7,)
         self._offset = torch.tensor(c.action_offset)                      # (7,)
         self._data: TrainingData | None = None                            # made lazily: demos
@@ -345,7 +347,7 @@ class Tabletop:
         """``n`` held-out examples (demos on held-out scenes, families in turn), the same for
         the same seed; for losses and latent-space analyses (rollouts: :meth:`evaluate`)."""
         rng = np.random.default_rng((EVAL_STREAM, seed))
-        env = TabletopEnv(self.sim_config)
+        env = TabletopEnv(self.eval_sim_config)
         out = []
         for i in range(n):
             fam = self.cfg.families[i % len(self.cfg.families)]
