@@ -107,9 +107,9 @@ class TabletopTaskConfig:
                        steps, then up to 2 hops, then all; ``(1000, 1000)`` 1-hop alone, then
                        all. Held-out relays are always of 1..``relay_hops`` hops, and both
                        policies train on the same schedule. A trial knob, off in the preset: it
-                       asks whether ``direct``, which misses even the 1-hop relays it places when
-                       trained on them alone, keeps them if the deeper ones come later, and what
-                       that costs the latent policy (docs/tabletop.md has the answer).
+                       asks whether ``direct``, which misses even the 1-hop relays within the
+                       preset's mix, learns them if they come first, and what that costs the
+                       latent policy (docs/tabletop.md has the answer).
     family_weights:    share of each family in a training batch (same order; normalised;
                        default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
                        the others' share: its look-ups are keyed by computed

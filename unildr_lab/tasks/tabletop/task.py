@@ -102,7 +102,7 @@ class Tabletop:
         else:
             self.cloud_encoder = FrozenCloudEncoder(c.cloud_grid, c.cloud_width, c.encoder_seed + 1)
         self.sim_config = TabletopConfig(relay_hops=c.relay_hops, relay_pads=c.relay_pads,
-                                         relay_hop_weights=c.relay_hop_weights)   # training demos
+                                         relay_hop_weights=c.relay_hop_weights)   # training scenes
         # held-out scenes: every hop count alike, so relay success means the same under any mix
         self.eval_sim_config = replace(self.sim_config, relay_hop_weights=None)
         self._scale = torch.tensor(c.action_scale)                        # (7,)
