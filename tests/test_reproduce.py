@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -194,6 +195,35 @@ def test_the_pool_starts_the_longest_runs_first():
                      ("pointer-chase", "direct", 0)]
     small = [job("tabletop", "unildr", 0, batch=2), job("tabletop", "direct", 0)]
     assert [r for _, r, *_ in longest_first(small)] == ["direct", "unildr"]
+
+
+def test_one_job_encodes_a_cold_frame_cache_entry_the_others_wait_or_run_elsewhere(tmp_path, monkeypatch):
+    """On a cold cache the pool's second slot takes a job that reads no entry (pointer-chase)
+    instead of a second job encoding the same frames; once the entry is written, or its
+    encoder is done, tabletop jobs start side by side again."""
+    from unildr_lab.reproduce import _cold_cache, next_ready
+    from unildr_lab.tasks.tabletop import training_data as td
+
+    monkeypatch.setenv(td.CACHE_ENV, str(tmp_path))
+    entry = _cold_cache("tabletop")
+    assert entry is not None and entry.startswith(str(tmp_path)) and _cold_cache("pointer-chase") is None
+
+    def job(task, run, seed):
+        return (task, run, seed, str(tmp_path / task / run / str(seed)), None, 4, ("intact",), {}, {}, None)
+
+    waiting = [("prefix", ("tabletop", "unildr", 0, "p0")), ("prefix", ("tabletop", "unildr", 1, "p1")),
+               ("run", job("tabletop", "direct", 0)), ("run", job("pointer-chase", "unildr", 0))]
+    encodes = lambda w: entry if w[1][0] == "tabletop" and not Path(entry).exists() else None  # noqa: E731
+    needs = lambda j: j[-1]                                                                     # noqa: E731
+    assert next_ready(waiting, set(), set(), needs, encodes) == waiting[0]
+    assert next_ready(waiting, set(), {entry}, needs, encodes) == waiting[3]        # not a 2nd encoder
+    assert next_ready(waiting[:3], set(), {entry}, needs, encodes) is None          # the slot waits
+    Path(entry).parent.mkdir(parents=True)
+    Path(entry).write_bytes(b"")                                                    # written
+    assert next_ready(waiting, set(), {entry}, needs, encodes) == waiting[0]
+    assert _cold_cache("tabletop") is None
+    monkeypatch.setenv(td.CACHE_ENV, "off")
+    assert _cold_cache("tabletop") is None
 
 
 def test_every_variant_is_in_an_analysis_and_plans_cover_both_toys():

@@ -222,16 +222,42 @@ def prefix_group(task: str, run_names: list[str], steps: int | None, model_kw: d
     return None, 0, set()
 
 
+ENTRY_POLL = 10.0      # seconds between looks at a frame cache entry another job is writing
+
+
+def _cold_cache(task: str) -> str | None:
+    """The frame cache entry ``task``'s runs train from, while it is not yet on disk; None for a
+    task without one (pointer-chase), with the cache off, or once it is written."""
+    if task != "tabletop":
+        return None
+    from .tasks import get_task
+    from .tasks.tabletop.training_data import cache_entry
+
+    path = cache_entry(get_task(task))
+    return None if path is None or path.exists() else str(path)
+
+
 def _schedule(prefixes: list[tuple], todo: list[tuple], jobs: int, threads: int):
     """Run the prefix jobs and the run jobs, ``jobs`` at a time, yielding each run job's rows as
     it ends. A job whose run starts from a shared prefix (its last field) waits for that prefix;
-    every other job may start at once. Free slots take the first ready job in the order given:
-    the prefixes first (each unblocks its group), then ``todo``'s (:func:`longest_first`)."""
+    while a running job encodes a frame cache entry, another job that would encode the same one
+    waits until it is written (every job of a task trains from one entry: the first fills it
+    early in its run, and two encoding it side by side would each spend the time); every other
+    job may start at once. Free slots take the first ready job in the order given: the
+    prefixes first (each unblocks its group), then ``todo``'s (:func:`longest_first`)."""
     def needs(j) -> str | None:
         shared, folder = j[-1], Path(j[3])
         if shared is None or (folder / "metrics.json").exists() or (folder / "trainer.json").exists():
             return None                           # no prefix, or the run has its own checkpoint
         return shared
+
+    cold = {task: _cold_cache(task) for task in {j[0] for j in todo}}
+
+    def encodes(w) -> str | None:              # the cold entry this job would encode, if any
+        entry = cold.get(w[1][0])
+        if entry is None or (Path(w[1][3]) / "metrics.json").exists() or Path(entry).exists():
+            return None
+        return entry
     waiting = [("prefix", p) for p in prefixes
                if any(needs(j) == p[3] for j in todo) and not (Path(p[3]) / "metrics.json").exists()]
     blocked = {p[3] for _, p in waiting}
@@ -244,22 +270,39 @@ def _schedule(prefixes: list[tuple], todo: list[tuple], jobs: int, threads: int)
         return
     with ProcessPoolExecutor(jobs) as pool:
         running: dict = {}
+        entries: dict = {}                               # running job -> the entry it encodes
         while waiting or running:
             while len(running) < jobs:
-                ready = next((w for w in waiting if w[0] == "prefix" or needs(w[1]) not in blocked), None)
+                encoding = {e for e in entries.values() if not Path(e).exists()}
+                ready = next_ready(waiting, blocked, encoding, needs, encodes)
                 if ready is None:
                     break
                 waiting.remove(ready)
                 kind, j = ready
-                running[pool.submit(_prefix_job if kind == "prefix" else _job, *j, threads)] = ready
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
+                fut = pool.submit(_prefix_job if kind == "prefix" else _job, *j, threads)
+                running[fut] = ready
+                if encodes(ready) is not None:
+                    entries[fut] = encodes(ready)
+            held = len(running) < jobs and waiting       # a slot idles: look again once in a while
+            done, _ = wait(running, timeout=ENTRY_POLL if held else None, return_when=FIRST_COMPLETED)
             for fut in done:
                 kind, j = running.pop(fut)
+                entry = entries.pop(fut, None)
+                if entry is not None and not Path(entry).exists():   # it could not write it (a
+                    cold[j[0]] = None                   # read-only disk): no job waits for it
                 out = fut.result()
                 if kind == "prefix":
                     blocked.discard(j[3])
                 else:
                     yield out
+
+
+def next_ready(waiting: list, blocked: set, encoding: set, needs, encodes):
+    """The first of ``waiting`` that may start now: not waiting for a prefix still in
+    ``blocked``, and not about to encode a frame cache entry in ``encoding`` (one a running job
+    encodes and has not yet written)."""
+    return next((w for w in waiting if (w[0] == "prefix" or needs(w[1]) not in blocked)
+                 and (encodes(w) is None or encodes(w) not in encoding)), None)
 
 
 def longest_first(todo: list[tuple]) -> list[tuple]:

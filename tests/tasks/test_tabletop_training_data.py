@@ -43,13 +43,15 @@ def cache(tmp_path, monkeypatch):
 def test_the_second_process_reads_the_first_ones_frames_bit_for_bit(cache, monkeypatch):
     monkeypatch.setenv(td.CACHE_ENV, "off")
     lazy = _fresh()
-    assert lazy.data.source == "encoded" and td.cache_dir() is None
+    assert lazy.data.source == "encoded" and td.cache_dir() is None and td.cache_entry(lazy) is None
     reference = _batches(lazy)
     monkeypatch.setenv(td.CACHE_ENV, str(cache.parent))
+    td._SHARED.clear()
+    entry = td.cache_entry(Tabletop(**TINY))                 # named before any demo is made
     first = _fresh()
     assert first.data.source == "encoded" and not cache.exists()           # nothing read yet
     assert _same(_batches(first), reference)       # past FILL_SHARE of the frames: fills the cache
-    assert first.data.source == "built" and len(list(cache.glob("*.safetensors"))) == 1
+    assert first.data.source == "built" and list(cache.glob("*.safetensors")) == [entry]
     second = _fresh()
     assert second.data.source == "cache" and _same(_batches(second), reference)
     # every frame of every demo is in the entry, including each demo's final scene

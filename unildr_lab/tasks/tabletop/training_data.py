@@ -68,6 +68,25 @@ def _source_digest() -> str:
     return h.hexdigest()
 
 
+def _entry_name(task, key: tuple) -> str:
+    facts = {"format": CACHE_FORMAT, "data": repr(key), "sim": asdict(task.sim_config),
+             "numpy": np.__version__, "torch": torch.__version__,
+             "python": sys.version_info[:2], "source": _source_digest()}
+    return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+
+
+def cache_entry(task) -> Path | None:
+    """Where the frame cache keeps ``task``'s training frames (None with the cache off), known
+    without making a demo: ``reproduce`` starts one run per cold entry, so that two runs do not
+    both encode the same frames."""
+    return _entry_path(task, task._data_key)
+
+
+def _entry_path(task, key: tuple) -> Path | None:
+    folder = cache_dir()
+    return None if folder is None else folder / "tabletop" / f"{_entry_name(task, key)}.safetensors"
+
+
 class TrainingData:
     """The demos of one data configuration, their ``(demo, tau0)`` pairs and a memo of their
     encoded frames, imagined hop frames and pose targets.
@@ -93,8 +112,7 @@ class TrainingData:
         self.n_frames = sum(len(d.scenes) for d in self.demos)
         self._encoded_here = 0
         self.source = "encoded"          # "encoded" (here, as needed), "built" (and written) or "cache"
-        folder = cache_dir()
-        self._path = None if folder is None else folder / "tabletop" / f"{self.entry_name(task)}.safetensors"
+        self._path = _entry_path(task, key)
         if self._path is not None and self._path.exists():
             self._read(self._path)
 
@@ -137,10 +155,7 @@ class TrainingData:
     # --- the frame cache -----------------------------------------------------------------
     def entry_name(self, task) -> str:
         """The cache entry of this data: a hash of everything the frames depend on."""
-        facts = {"format": CACHE_FORMAT, "data": repr(self.key), "sim": asdict(task.sim_config),
-                 "numpy": np.__version__, "torch": torch.__version__,
-                 "python": sys.version_info[:2], "source": _source_digest()}
-        return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+        return _entry_name(task, self.key)
 
     def _manifest(self) -> list[list[int]]:
         return [[d.seed, d.T, len(d.scenes)] for d in self.demos]
@@ -206,4 +221,4 @@ class TrainingData:
             raise ValueError("its frame count is not this config's")
 
 
-__all__ = ["CACHE_ENV", "TrainingData", "cache_dir"]
+__all__ = ["CACHE_ENV", "TrainingData", "cache_dir", "cache_entry"]
