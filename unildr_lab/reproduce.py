@@ -281,8 +281,8 @@ def _schedule(prefixes: list[tuple], todo: list[tuple], jobs: int, threads: int)
                 kind, j = ready
                 fut = pool.submit(_prefix_job if kind == "prefix" else _job, *j, threads)
                 running[fut] = ready
-                if encodes(ready) is not None:
-                    entries[fut] = encodes(ready)
+                if (entry := encodes(ready)) is not None:
+                    entries[fut] = entry
             held = len(running) < jobs and waiting       # a slot idles: look again once in a while
             done, _ = wait(running, timeout=ENTRY_POLL if held else None, return_when=FIRST_COMPLETED)
             for fut in done:
@@ -302,7 +302,7 @@ def next_ready(waiting: list, blocked: set, encoding: set, needs, encodes):
     ``blocked``, and not about to encode a frame cache entry in ``encoding`` (one a running job
     encodes and has not yet written)."""
     return next((w for w in waiting if (w[0] == "prefix" or needs(w[1]) not in blocked)
-                 and (encodes(w) is None or encodes(w) not in encoding)), None)
+                 and encodes(w) not in encoding), None)
 
 
 def longest_first(todo: list[tuple]) -> list[tuple]:
