@@ -10,7 +10,8 @@ as the deepest look-up the task asks for grows, how does the lead grow? At each 
 policies are the preset's own training (``unildr-lab train --task tabletop --variant V --seed
 S``) with ``t.relay_hops=H``: held-out relays of 1..H hops, the chain's ``max_blocks``, the demos,
 all follow it. A training hop mix (``relay_hop_weights``, the preset's or ``t.``'s) is carried
-to each ``H`` by :func:`hop_weights_at`: the 1-hop relays keep their share of the relays.
+to each ``H`` by :func:`unildr_lab.tasks.tabletop.config.carry_hop_weights`: the 1-hop relays
+keep their share of the relays.
 
 Run folders are ``RUNS/{policy}-h{H}-s{seed}``. A finished folder is reused only if it holds the
 run this would train (:func:`unildr_lab.runs.check_finished`: the same model, train and task
@@ -46,25 +47,13 @@ def folder(runs: Path, policy: str, hops: int, seed: int) -> Path:
     return Path(runs) / f"{policy}-h{hops}-s{seed}"
 
 
-def hop_weights_at(weights, hops: int):
-    """The training hop mix at ``relay_hops=hops`` of a mix given for another hop count: the
-    1-hop relays keep their share and the deeper hop counts share the rest alike; a mix of
-    ``hops`` weights is kept as given, and uniform (None) stays uniform."""
-    if weights is None or len(weights) == hops:
-        return None if weights is None else tuple(weights)
-    if hops == 1:
-        return None                                    # every relay is a 1-hop one
-    first = weights[0] / sum(weights)
-    return (first, *[(1 - first) / (hops - 1)] * (hops - 1))
-
-
 def _task(hops: int, task_kw: dict):
     from unildr_lab.tasks import get_task
-    from unildr_lab.tasks.tabletop.config import TabletopTaskConfig
+    from unildr_lab.tasks.tabletop.config import PRESET_HOP_WEIGHTS, carry_hop_weights
 
-    weights = task_kw.get("relay_hop_weights", TabletopTaskConfig.relay_hop_weights)
+    weights = task_kw.get("relay_hop_weights", PRESET_HOP_WEIGHTS)
     return get_task("tabletop", **{**task_kw, "relay_hops": hops,
-                                   "relay_hop_weights": hop_weights_at(weights, hops)})
+                                   "relay_hop_weights": carry_hop_weights(weights, hops)})
 
 
 def _finished(job: tuple) -> bool:

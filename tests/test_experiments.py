@@ -249,13 +249,11 @@ def test_hop_sweep_trains_each_knob_setting_reuses_finished_runs_and_refuses_oth
     assert not (runs / "unildr-h3-s0").exists()     # refused before anything was trained
     with pytest.raises(SystemExit, match="--hops"):
         sweep.main(["t.relay_hops=2"])
-    # a training hop mix keeps its 1-hop share at every knob setting, the rest shared alike
-    assert sweep.hop_weights_at(None, 2) is None and sweep.hop_weights_at((5, 2, 2), 1) is None
-    assert sweep.hop_weights_at((5, 2, 2), 3) == (5, 2, 2)
-    assert sweep.hop_weights_at((5, 2, 2), 2) == pytest.approx((5 / 9, 4 / 9))
-    assert sweep.hop_weights_at((6, 2), 4) == pytest.approx((0.75, 1 / 12, 1 / 12, 1 / 12))
-    task = sweep._task(2, {"relay_hop_weights": [5, 2, 2]})
-    assert task.cfg.relay_hop_weights == pytest.approx((5 / 9, 4 / 9))
+    # a training hop mix, the preset's or one passed in, keeps its 1-hop share at every knob setting
+    assert sweep._task(2, {}).cfg.relay_hop_weights == pytest.approx((5 / 9, 4 / 9))
+    carried = sweep._task(2, {"relay_hop_weights": [6, 2, 1]}).cfg.relay_hop_weights
+    assert carried == pytest.approx((2 / 3, 1 / 3))
+    assert sweep._task(1, {}).cfg.relay_hop_weights is None
 
 
 def test_compare_runs_says_same_only_for_the_same_runs(tmp_path, capsys):

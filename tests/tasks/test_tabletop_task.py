@@ -33,7 +33,13 @@ from unildr_lab.tasks.tabletop import (
     rollout,
     success,
 )
-from unildr_lab.tasks.tabletop.config import EVAL_SCENE_BASE, eval_scene_seed
+from unildr_lab.tasks.tabletop.config import (
+    EVAL_SCENE_BASE,
+    PRESET_FAMILY_WEIGHTS,
+    PRESET_HOP_WEIGHTS,
+    carry_hop_weights,
+    eval_scene_seed,
+)
 from unildr_lab.tasks.tabletop.expert import imagined_hops, pose_targets
 from unildr_lab.tasks.tabletop.scene import HALF, MARKER_SIZE, MARKER_Z, PAD_SIZE
 
@@ -122,6 +128,17 @@ def test_the_hop_mix_is_a_task_knob():
     for bad in ((1, 1), (1, -1, 1), (0, 0, 0), (1, float("nan"), 1)):
         with pytest.raises(ValueError, match="relay_hop_weights"):
             TabletopTaskConfig(relay_hop_weights=bad)
+    # the preset's mix, 5 : 2 : 2, is carried to other hop counts: the 1-hop relays keep 5/9
+    assert TabletopTaskConfig().relay_hop_weights == PRESET_HOP_WEIGHTS == (5, 2, 2)
+    assert TabletopTaskConfig(relay_hops=2).relay_hop_weights == pytest.approx((5 / 9, 4 / 9))
+    assert TabletopTaskConfig(relay_hops=4, relay_pads=6).relay_hop_weights == pytest.approx(
+        (5 / 9, 4 / 27, 4 / 27, 4 / 27))
+    assert TabletopTaskConfig(relay_hops=1).relay_hop_weights is None
+    assert TabletopTaskConfig(relay_hop_weights=None).relay_hop_weights is None       # uniform
+    assert carry_hop_weights((6, 2), 4) == pytest.approx((0.75, 1 / 12, 1 / 12, 1 / 12))
+    assert carry_hop_weights((0, 0, 1), 3) == (0, 0, 1) and carry_hop_weights(None, 2) is None
+    with pytest.raises(ValueError, match="relay_hop_weights"):            # a mix passed in is not
+        TabletopTaskConfig(relay_hops=2, relay_hop_weights=(5.0, 2.0, 2.0))   # carried silently
 
 
 def test_the_relay_curriculum_adds_one_hop_count_per_stage():
@@ -143,7 +160,7 @@ def test_the_relay_curriculum_adds_one_hop_count_per_stage():
         assert [(e.meta["seed"], e.meta["tau0"], e.meta["ratio"]) for e in a] == \
             [(e.meta["seed"], e.meta["tau0"], e.meta["ratio"]) for e in b]
         assert all(torch.equal(x.output.data, y.output.data) for x, y in zip(a, b, strict=True))
-    held = TabletopEnv(staged.sim_config)                        # held-out relays keep every count
+    held = TabletopEnv(staged.eval_sim_config)                   # held-out relays keep every count
     assert {held.reset(s, "relay").hops for s in staged.eval_episodes(30, 0)[0]} == {1, 2, 3}
     assert Tabletop(**kw, relay_curriculum=[4, 4]).cfg.relay_hops_at(4) == 3 == plain.cfg.relay_hops_at(0)
     for bad in ((5,), (5, 10, 15), (10, 5), (-1, 5), (1.5, 2), (True, 2)):
@@ -154,6 +171,8 @@ def test_the_relay_curriculum_adds_one_hop_count_per_stage():
 def test_demos_per_family_takes_one_count_per_family():
     task = Tabletop(**{**TINY_TASK, "demos_per_family": [1, 2, 3]})
     assert task.cfg.demos_per_family == (1, 2, 3) and task.cfg.demos("relay") == 3
+    assert TabletopTaskConfig().demos_per_family == (1000, 1000, 1800)      # the preset's
+    assert TabletopTaskConfig(families=("relay", "sort"), max_steps=(9, 9)).demos_per_family == (1800, 1000)
     made = [d.family for d in task.demos]          # failed (perturbed) demos are dropped
     assert made.count("pick_place") <= 1 and made.count("stack") <= 2 and 1 <= made.count("relay") <= 3
     assert {d.seed for d in task.demos if d.family == "relay"} <= {0, 1, 2}
@@ -457,7 +476,7 @@ def test_expert_keyframe_poses_replay_a_noiseless_demo_to_success(task, family):
     """Closed loop: at every step the expert's keyframe pose (``pose_targets``) through
     ``to_sim_actions`` from the simulator's current state is the demo's own action, and the
     replay ends where the demo did, successful."""
-    for demo in make_demos(family, 4, seed=5):
+    for demo in make_demos(family, 4, 5, task.sim_config):
         assert demo.success
         targets, env = pose_targets(demo), TabletopEnv(task.sim_config)
         scene = env.reset(demo.seed, family)
@@ -744,9 +763,11 @@ def test_batches_are_pure_functions_of_seed_and_step(task):
 
 
 def test_batches_draw_families_by_their_weights(task):
-    """``family_weights`` (default: relay twice the others) sets each family's share of a
+    """``family_weights`` (default: relay 8, stack 2, the others 1) sets each family's share of a
     training batch; a zero weight leaves the family out."""
-    assert task.cfg.family_weights == tuple(2.0 if f == "relay" else 1.0 for f in task.cfg.families)
+    assert task.cfg.family_weights == tuple(PRESET_FAMILY_WEIGHTS.get(f, 1.0) for f in task.cfg.families)
+    assert TabletopTaskConfig().family_weights == (1.0, 2.0, 8.0)
+    assert TabletopTaskConfig(families=("sort", "relay"), max_steps=(9, 9)).family_weights == (1.0, 8.0)
     counts = Counter(ex.meta["family"] for s in range(40) for ex in task.batch(s, 64, seed=0))
     n, w = sum(counts.values()), np.array(task.cfg.family_weights) / sum(task.cfg.family_weights)
     for f, share in zip(task.cfg.families, w, strict=True):     # 2560 draws: 4 sigma is under 0.04
@@ -840,7 +861,7 @@ def test_evaluate_returns_the_documented_keys(task):
     assert res["decisions_per_second"] > 0 and 0.0 <= res["success"] <= 1.0
     # relay success by hop count: the held-out relay scenes' hop counts, their rollouts' results
     seeds, fams = task.eval_episodes(n, data_seed=1)
-    env = TabletopEnv(task.sim_config)
+    env = TabletopEnv(task.eval_sim_config)
     relay = [(str(env.reset(s, f).hops), c) for s, f, c in zip(seeds, fams, res["correct"], strict=True)
              if f == "relay"]
     assert res["n_by_hops"] == dict(Counter(h for h, _ in relay))

@@ -25,13 +25,34 @@ STEP_CLOUDS = ("pooled", "objects")
 CLOUD_ENCODERS = ("palette", "palette-colour", "palette-objects", "random")
 
 
+#: The preset's training mix (docs/tabletop.md): each family's share of a batch (1 for a family
+#: not named), its demo count (1000 for one not named), and the share of each relay hop count
+#: at ``relay_hops=3`` (1-hop relays 5/9 of the relays).
+PRESET_FAMILY_WEIGHTS = {"relay": 8.0, "stack": 2.0}
+PRESET_DEMOS = {"relay": 1800}
+PRESET_HOP_WEIGHTS = (5.0, 2.0, 2.0)
+
+
+def carry_hop_weights(weights: tuple[float, ...] | None, hops: int) -> tuple[float, ...] | None:
+    """A training hop mix given for one hop count, at ``relay_hops=hops``: the 1-hop relays keep
+    their share and the deeper hop counts share the rest alike. A mix of ``hops`` weights is
+    kept as given; uniform (None) stays uniform, and so does every mix at one hop."""
+    if weights is None or len(weights) == hops:
+        return None if weights is None else tuple(weights)
+    if hops == 1:
+        return None
+    first = weights[0] / sum(weights)
+    return (first, *[(1 - first) / (hops - 1)] * (hops - 1))
+
+
 @dataclass
 class TabletopTaskConfig:
     """Everything that defines the data and the frozen encoders (JSON-able; rebuilds the task).
 
     families:          task families used for training and evaluation.
     demos_per_family:  expert demos per family, or one count per family (same order; the
-                       paper has 100 per RLBench task). The toy has 1000: with 100 relay
+                       paper has 100 per RLBench task). Default None: 1000 per family, 1800
+                       relays (1000 of 1 hop under the preset's hop mix). With 100 relay
                        scenes the latent policy learned each training scene's look-ups and
                        not the look-up itself (``experiments/tabletop_diagnose.py --hops N
                        --train-scenes`` against held-out scenes); a look-up keyed by a
@@ -98,7 +119,13 @@ class TabletopTaskConfig:
                        :class:`.sim.TabletopConfig`, whose defaults these are; training demos,
                        held-out scenes and the chain's ``max_blocks`` all follow them).
     relay_hop_weights: the share of each hop count 1..``relay_hops`` among the training relay
-                       demos (normalised; default None: uniform). Held-out relays stay uniform
+                       demos (normalised; None: uniform). The default, ``PRESET_HOP_WEIGHTS``
+                       (5 : 2 : 2), is carried to another ``relay_hops`` by
+                       :func:`carry_hop_weights`; a mix passed in must have one weight per
+                       hop count. `direct` learns the single look-up only from about three
+                       times the 1-hop relays the latent policy needs, so the 1-hop relays
+                       take most of them and the deeper ones keep the latent policy's share
+                       (docs/tabletop.md). Held-out relays stay uniform
                        (``Tabletop.eval_sim_config``), so relay success, and each hop count's
                        number of rollouts, mean the same under every mix.
     relay_curriculum:  the training step from which relays of 2, 3, ... hops are drawn, one per
@@ -111,14 +138,16 @@ class TabletopTaskConfig:
                        preset's mix, learns them if they come first, and what that costs the
                        latent policy (docs/tabletop.md has the answer).
     family_weights:    share of each family in a training batch (same order; normalised;
-                       default None: 2 for ``relay``, 1 for the others). ``relay`` gets twice
-                       the others' share: its look-ups are keyed by computed
+                       default None: 8 for ``relay``, 2 for ``stack``, 1 for the others).
+                       ``relay`` takes most of each batch: its look-ups are keyed by computed
                        values, which sit on a long plateau before they are learned (as in
-                       pointer-chase), while the other families need only control.
+                       pointer-chase), and `direct` needs many 1-hop relays to learn even one
+                       look-up; of the families that need only control, stacking asks the
+                       most precise place pose (docs/tabletop.md).
     """
 
     families: tuple[str, ...] = ("pick_place", "stack", "relay")
-    demos_per_family: int | tuple[int, ...] = 1000
+    demos_per_family: int | tuple[int, ...] | None = None
     demo_seed: int = 0
     demo_noise: float = 0.3
     image_size: int = 32
@@ -144,7 +173,7 @@ class TabletopTaskConfig:
     max_steps: tuple[int, ...] = (40, 40, 40)
     relay_hops: int = 3
     relay_pads: int = 5
-    relay_hop_weights: tuple[float, ...] | None = None
+    relay_hop_weights: tuple[float, ...] | None = PRESET_HOP_WEIGHTS
     relay_curriculum: tuple[int, ...] = ()
     family_weights: tuple[float, ...] | None = None
 
@@ -167,7 +196,7 @@ class TabletopTaskConfig:
         self.action_offset = tuple(float(s) for s in self.action_offset)
         self.max_steps = tuple(int(s) for s in self.max_steps)
         if self.family_weights is None:
-            self.family_weights = tuple(2.0 if f == "relay" else 1.0 for f in self.families)
+            self.family_weights = tuple(PRESET_FAMILY_WEIGHTS.get(f, 1.0) for f in self.families)
         self.family_weights = tuple(float(w) for w in self.family_weights)
         if len(self.family_weights) != len(self.families) or min(self.family_weights) < 0 \
                 or sum(self.family_weights) <= 0:
@@ -180,6 +209,8 @@ class TabletopTaskConfig:
         if len(self.max_steps) != len(self.families) or min(self.max_steps) < 1:
             raise ValueError(f"max_steps needs one positive limit per family ({len(self.families)}), "
                              f"got {self.max_steps}")
+        if self.demos_per_family is None:
+            self.demos_per_family = tuple(PRESET_DEMOS.get(f, 1000) for f in self.families)
         if isinstance(self.demos_per_family, list | tuple):
             self.demos_per_family = tuple(self.demos_per_family)
             if len(self.demos_per_family) != len(self.families) or any(
@@ -211,6 +242,8 @@ class TabletopTaskConfig:
         if c and (len(c) != self.relay_hops - 1 or not steps_ok or list(c) != sorted(c)):
             raise ValueError(f"relay_curriculum must be empty or {self.relay_hops - 1} non-decreasing "
                              f"training steps (one per hop count 2..{self.relay_hops}), got {c!r}")
+        if self.relay_hop_weights is PRESET_HOP_WEIGHTS:        # the default, not a mix passed in
+            self.relay_hop_weights = carry_hop_weights(PRESET_HOP_WEIGHTS, self.relay_hops)
         if self.relay_hop_weights is not None:
             self.relay_hop_weights = TabletopConfig(
                 relay_hops=self.relay_hops, relay_pads=self.relay_pads,

@@ -362,7 +362,9 @@ class Tabletop:
         thought blocks of one token (as pointer-chase: each block carries one keyframe's
         step), room for the longest relay chain (hops + the next keyframe's three steps);
         ``ode_steps=3``, ``diffusion_samples=2``: see the design notes (``l2`` / ``cosine``
-        keep one draw, :func:`unildr_lab.runs.model_config`); ``diffusion_warmup``: see docs/tabletop.md."""
+        keep one draw, :func:`unildr_lab.runs.model_config`); ``diffusion_warmup`` and
+        ``latent_temperature=0`` (inference: each thought block's ODE starts from the noise's
+        mean, a sharper subgoal; chosen on validation scenes): see docs/tabletop.md."""
         hops = self.sim_config.relay_hops if "relay" in self.cfg.families else 0
         return dict(output="action", mot=True, action_dim=ACTION_DIM,
                     action_horizon=self.cfg.action_horizon, hidden_size=64, num_layers=3,
@@ -371,7 +373,7 @@ class Tabletop:
                     max_answer_tokens=1,
                     max_target_tokens=max(8, self.cloud_encoder.n_tokens, self.image_encoder.n_tokens),
                     ode_steps=3, action_steps=10, flow_prediction="clean", action_prediction="clean",
-                    diffusion_samples=2, diffusion_warmup=1 / 3)
+                    diffusion_samples=2, diffusion_warmup=1 / 3, latent_temperature=0.0)
 
     def train_preset(self) -> dict:
         """TrainConfig fields of this toy, shared by every variant. 4000 steps: a seed that
