@@ -15,10 +15,11 @@ same weights: as the trainer runs it (packed padding left out of the backbone's 
 and prints the median of each and their ratio.
 
 ``--data`` times the batch making alone instead (what the step timing leaves out, and a run
-pays at every step): ``--steps`` training batches drawn by a task object, after its first
-(which builds its lazy data), then the same by a second task object of the same config, as a
-process's later runs draw them (pointer-chase's examples are memoised per config in the
-process, :meth:`.PointerChase.example`).
+pays at every step): a task object's first batch, which builds its lazy data (tabletop: makes
+the expert demos and reads the frame cache, inside a run's ``train_seconds``), then ``--steps``
+training batches, then the same by a second task object of the same config, as a process's
+later runs draw them (pointer-chase's examples are memoised per config in the process,
+:meth:`.PointerChase.example`); wall and CPU seconds (the CPU time holds on a busy machine).
 
 ``--parts`` splits the same steps into the phases of the trainer's step, the median over the
 steps of each: checking the batch (``validate``), pass 1 (``encode``), embedding x, passes 2
@@ -71,12 +72,17 @@ def main(argv: list[str] | None = None) -> None:
         batch_size = {**task.train_preset(), **train_kw}["batch_size"]
         for label in ("a task object", "a second task object of the same config"):
             task = configured(args.task, args.variant, task_kw, over)[0]
+            t0, c0 = time.perf_counter(), time.process_time()
             task.batch(0, batch_size, 0)
-            t0 = time.perf_counter()
+            print(f"{args.task} batch 0 of {batch_size}, {label} (with its lazy data): "
+                  f"{time.perf_counter() - t0:.1f} s, {time.process_time() - c0:.1f} s of CPU")
+            t0, c0 = time.perf_counter(), time.process_time()
             for i in range(1, args.steps + 1):
                 task.batch(i, batch_size, 0)
             ms = (time.perf_counter() - t0) / args.steps * 1e3
-            print(f"{args.task} batches 1..{args.steps} of {batch_size}, {label}: {ms:.1f} ms a batch")
+            cpu = (time.process_time() - c0) / args.steps * 1e3
+            print(f"{args.task} batches 1..{args.steps} of {batch_size}, {label}: {ms:.1f} ms a batch "
+                  f"({cpu:.1f} ms of CPU)")
         return
     torch.manual_seed(0)
     model = UniLaDiR(cfg)

@@ -136,8 +136,11 @@ def test_step_time_prints_the_time_and_the_tokens_of_each_pass(capsys):
     assert re.search(r"x shared / one call per pass: \d+\.\d\d", out)         # then the ratio
     step_time.main(["--task", "pointer-chase", "--steps", "3", "--data", "r.batch_size=4"])
     lines = capsys.readouterr().out.splitlines()
-    assert [re.fullmatch(r"pointer-chase batches 1..3 of 4, (.*): \d+\.\d ms a batch", x).group(1)
-            for x in lines] == ["a task object", "a second task object of the same config"]
+    labels = ["a task object", "a second task object of the same config"]
+    assert [re.fullmatch(r"pointer-chase batch 0 of 4, (.*) \(with its lazy data\): "
+                         r"\d+\.\d s, \d+\.\d s of CPU", x).group(1) for x in lines[::2]] == labels
+    assert [re.fullmatch(r"pointer-chase batches 1..3 of 4, (.*): \d+\.\d ms a batch "
+                         r"\(\d+\.\d ms of CPU\)", x).group(1) for x in lines[1::2]] == labels
     step_time.main(["--task", "pointer-chase", "--steps", "2", "--parts", "m.hidden_size=16"])
     parts = re.findall(r"^  (.*): \d+\.\d ms a step$", capsys.readouterr().out, flags=re.M)
     assert parts == ["checking the batch", "pass 1", "embedding x", "passes 2 and 3",
