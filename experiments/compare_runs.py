@@ -9,6 +9,10 @@ same evaluation results) or what differs, then the count. A change meant to leav
 as it was (a faster data path, a shared prefix, :mod:`unildr_lab.shared_prefix`) should leave
 every line ``same``. Shared prefix folders (``prefix-HOST``) are not runs and are skipped. The
 exit status is 1 when a run differs, 2 when the folders share no finished run.
+
+``--seconds`` adds each run's ``train_seconds`` in both folders and their ratio (second over
+first), then the ratios' mean and range: how much slower or faster the same plan trained, by run
+(a forked run's seconds include its shared prefix's, as in ``reproduce``'s rows).
 """
 
 from __future__ import annotations
@@ -54,17 +58,27 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("first", type=Path)
     ap.add_argument("second", type=Path)
+    ap.add_argument("--seconds", action="store_true", help="also each run's train_seconds and their ratio")
     args = ap.parse_args(argv)
     common = sorted(finished(args.first) & finished(args.second))
     if not common:
         print(f"{args.first} and {args.second} share no finished run")
         return 2
-    bad = 0
+    bad, ratios = 0, []
     for rel in common:
         diff = differences(args.first / rel, args.second / rel)
         bad += bool(diff)
-        print(f"{rel}: {'; '.join(diff) if diff else 'same'}")
+        line = f"{rel}: {'; '.join(diff) if diff else 'same'}"
+        if args.seconds:
+            sa, sb = (json.loads((d / rel / "metrics.json").read_text())["train_seconds"]
+                      for d in (args.first, args.second))
+            ratios.append(sb / sa)
+            line += f" | train_seconds {sa:.0f} -> {sb:.0f} s ({ratios[-1]:.2f})"
+        print(line)
     print(f"{len(common) - bad} of {len(common)} runs the same")
+    if ratios:
+        print(f"train_seconds ratio (second / first) over {len(ratios)} runs: mean "
+              f"{sum(ratios) / len(ratios):.2f}, {min(ratios):.2f}-{max(ratios):.2f}")
     return 1 if bad else 0
 
 

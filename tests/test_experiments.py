@@ -2,6 +2,7 @@
 prints one evaluation line per interval."""
 
 import importlib.util
+import json
 import re
 from pathlib import Path
 
@@ -275,3 +276,12 @@ def test_compare_runs_says_same_only_for_the_same_runs(tmp_path, capsys):
     assert out[1].startswith("pointer-chase/unildr/seed1: ") and "weight tensors differ" in out[1]
     assert "logged losses differ" in out[1] and out[2] == "1 of 2 runs the same"
     assert compare.main([str(tmp_path / "a"), str(tmp_path / "nothing")]) == 2
+    capsys.readouterr()
+    compare.main([str(tmp_path / "a"), str(tmp_path / "b"), "--seconds"])
+    out = capsys.readouterr().out.splitlines()
+    metrics = [tmp_path / r / "pointer-chase/unildr/seed0/metrics.json" for r in ("a", "b")]
+    secs = [json.loads(m.read_text())["train_seconds"] for m in metrics]
+    assert out[0] == f"pointer-chase/unildr/seed0: same | train_seconds {secs[0]:.0f} -> {secs[1]:.0f} s " \
+                     f"({secs[1] / secs[0]:.2f})"
+    assert re.fullmatch(r"train_seconds ratio \(second / first\) over 2 runs: mean \d+\.\d\d, "
+                        r"\d+\.\d\d-\d+\.\d\d", out[-1])
