@@ -52,7 +52,8 @@ def test_a_changed_value_makes_the_check_fail(tmp_path):
     row["value"] += 0.1                                   # the JSON changes, the README does not
     (tmp_path / "figures" / "results.json").write_text(json.dumps(results))
     assert docs_gen.stale(tmp_path) == ["README.md: results", "docs/results.md: results"]
-    results["meta"]["wall_seconds"] += 100                # and so does the invocation's time
+    parts(results["meta"])[0]["wall_seconds"] += 100      # and so does an invocation's time (a
+                                                          # merged file times each part)
     (tmp_path / "figures" / "results.json").write_text(json.dumps(results))
     assert docs_gen.stale(tmp_path) == ["README.md: results", "docs/results.md: results",
                                         "docs/results.md: timing"]
