@@ -1,10 +1,15 @@
 """The tabletop frame cache: a run reads the frames a previous process encoded, bit for bit, and
 never reads an entry of other data or older code."""
 
+import json
 import warnings
 
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
+
+from unildr_lab.checkpoint import save_tensors
 
 from unildr_lab.tasks.tabletop import Tabletop
 from unildr_lab.tasks.tabletop import training_data as td
@@ -98,6 +103,47 @@ def test_an_entry_of_other_demos_is_never_read(cache):
     with pytest.warns(UserWarning, match="not this config's"):
         again = _fresh(demo_seed=5)
     assert again.data.source == "encoded" and not again.data.memo                  # nothing read
+
+
+def test_a_run_that_reads_an_entry_runs_no_expert(cache, monkeypatch):
+    reference = _batches(_fresh())                                      # builds the entry
+    td._SHARED.clear()
+
+    def no_expert(*a, **k):
+        raise AssertionError("the demos were made although the entry lists them")
+    monkeypatch.setattr(td, "make_demos", no_expert)
+    task = Tabletop(**TINY)
+    assert task.data.source == "cache" and _same(_batches(task), reference)
+    with pytest.raises(AssertionError, match="were made"):
+        task.data.demos                                                  # scenes: made on demand
+    monkeypatch.undo()
+    assert [td.DemoInfo.of(d).row() for d in task.data.demos] == [i.row() for i in task.data.info]
+
+
+def test_demos_made_later_are_checked_against_the_entrys_table(cache):
+    _batches(_fresh())
+    (entry,) = cache.glob("*.safetensors")
+    with safe_open(str(entry), "pt") as f:
+        meta = f.metadata()
+    rows = json.loads(meta["demos"])
+    rows[0][2] += 1                                                      # another reset seed
+    save_tensors(entry, load_file(str(entry)), metadata={**meta, "demos": json.dumps(rows)})
+    td._SHARED.clear()
+    task = Tabletop(**TINY)
+    assert task.data.source == "cache" and task.data.info[0].seed == rows[0][2]
+    with pytest.raises(ValueError, match="not the ones the frame cache entry lists"):
+        task.data.demos
+
+
+def test_kept_example_parts_are_the_parts_made_again(cache, monkeypatch):
+    kept = _batches(_fresh()) + _batches(_fresh())      # the second task reads them from memory
+    monkeypatch.setattr(td.TrainingData, "keeper", lambda self, scope, d: lambda what, make: make())
+    made = _batches(_fresh()) + _batches(_fresh())
+    assert _same(kept, made)
+    # another example config over the same data keeps its own parts
+    a, b = _fresh(), Tabletop(**TINY, action_horizon=2)
+    assert a.data is b.data and {ex.output.data.shape[0] for ex in _batches(a)} == {a.cfg.action_horizon}
+    assert {ex.output.data.shape[0] for ex in _batches(b)} == {2}
 
 
 def test_an_unwritable_cache_warns_and_trains_on(tmp_path, monkeypatch):

@@ -88,6 +88,11 @@ class Demo:
         """Number of actions."""
         return len(self.actions)
 
+    @property
+    def hops(self) -> int:
+        """Look-ups its instruction asks (``relay``; 0 for the other families)."""
+        return int(self.scenes[0].hops)
+
 
 def _pick_place(xyz: np.ndarray, dest_xy: np.ndarray, rest_z: float) -> list[Keyframe]:
     """Keyframes to move the block centred at ``xyz`` (3,) to rest at ``(dest_xy, rest_z)``."""

@@ -259,12 +259,6 @@ class Tabletop:
         """The training demos (:attr:`data`)."""
         return self.data.demos
 
-    def _demo_targets(self, d: int) -> np.ndarray:
-        return self.data.targets(d)
-
-    def _demo_hops(self, d: int) -> list[Encoded]:
-        return self.data.hops(self, d)
-
     def _demo_encoded(self, d: int, t: int) -> Encoded:
         return self.data.encoded(self, d, t)
 
@@ -285,49 +279,54 @@ class Tabletop:
         return Observation(obs.image, cloud, obs.state)
 
     def example_from_demo(self, demo: Demo, tau0: int, ratio: int, delta: int,
-                          encoded=None, hops=None, targets=None) -> Example:
+                          encoded=None, hops=None, targets=None, keep=None) -> Example:
         """The example of ``demo`` at reasoning time ``tau0``, decision time ``tau0 + delta``
         (clipped to the last action); see the module docstring. ``encoded(t)`` gives the
         :class:`Encoded` observation at step t (default: encode ``demo.scenes[t]``), ``hops``
-        the demo's :meth:`hop_frames`, ``targets`` its :func:`pose_targets` (default: computed)."""
+        the demo's :meth:`hop_frames`, ``targets`` its :func:`pose_targets` (default: computed);
+        ``keep(what, make)`` may return a kept ``make()`` (:meth:`.TrainingData.keeper`); with
+        all four, ``demo`` may be a :class:`.training_data.DemoInfo`."""
         if not 0 <= tau0 < demo.T:
             raise ValueError(f"tau0 must be in [0, {demo.T}), got {tau0}")
         if encoded is None:
             def encoded(t):
                 return self.encode(self.observe(demo.scenes[t], demo.seed))
-        H = self.cfg.action_horizon
+        keep = keep or (lambda what, make: make())
+        H, instr = self.cfg.action_horizon, demo.instruction
         tau = min(tau0 + delta, demo.T - 1)
         j = int(np.searchsorted(demo.keyframes, tau0, side="right"))     # first keyframe > tau0
         k = int(demo.keyframes[j])
-        e_x = encoded(tau if self.cfg.observation == "decision" else tau0)
-        e_k, e_tau = encoded(k), encoded(tau)
-        targets = pose_targets(demo) if targets is None else targets     # (T, 7)
-        chunk = targets[tau: tau + H]                                      # (<=H, 7)
-        if len(chunk) < H:   # past the end: stay at the last pose
-            chunk = np.concatenate([chunk, np.repeat(targets[-1:], H - len(chunk), 0)])
-        y = self.normalise(torch.from_numpy(np.ascontiguousarray(chunk)))  # (H, 7) target poses
-        steps = []
+        t_x = tau if self.cfg.observation == "decision" else tau0
 
-        def feats(e: Encoded, m: str) -> Tensor:
-            return self.step_features(e, m, demo.instruction)
+        def chunk() -> Tensor:                                           # (H, 7) target poses
+            poses = pose_targets(demo) if targets is None else targets   # (T, 7)
+            c = poses[tau: tau + H]                                       # (<=H, 7)
+            if len(c) < H:   # past the end: stay at the last pose
+                c = np.concatenate([c, np.repeat(poses[-1:], H - len(c), 0)])
+            return self.normalise(torch.from_numpy(np.ascontiguousarray(c)))
 
-        if demo.family == "relay" and tau0 < demo.keyframes[demo.keyframe_names.index("release")]:
-            for e_h in (self.hop_frames(demo) if hops is None else hops):
-                steps += [Step(m, feats(e_h, m)) for m in self.cfg.hop_modalities]
-        steps += [Step(m, feats(e_k, m)) for m in self.cfg.step_order]
+        # a relay's chain starts with one imagined keyframe per hop until the block is released
+        imagine = demo.family == "relay" and tau0 < demo.keyframes[demo.keyframe_names.index("release")]
+
+        def chain() -> list[Step]:
+            steps, e_k = [], encoded(k)
+            for e_h in ((self.hop_frames(demo) if hops is None else hops) if imagine else ()):
+                steps += [Step(m, self.step_features(e_h, m, instr)) for m in self.cfg.hop_modalities]
+            return steps + [Step(m, self.step_features(e_k, m, instr)) for m in self.cfg.step_order]
+
         meta = {"family": demo.family, "seed": demo.seed, "tau0": tau0, "tau": tau, "ratio": ratio,
-                "keyframe": k, "keyframe_name": demo.keyframe_names[j],
-                "hops": int(demo.scenes[0].hops)}
-        return Example(self.inputs(e_x, demo.instruction), steps, Piece("action", y), meta,
-                       output_context=[Piece("state", e_tau.state)])
+                "keyframe": k, "keyframe_name": demo.keyframe_names[j], "hops": int(demo.hops)}
+        return Example(list(keep(("x", t_x), lambda: self.inputs(encoded(t_x), instr))),
+                       list(keep(("steps", k, imagine), chain)), Piece("action", keep(("y", tau), chunk)),
+                       meta, output_context=[Piece("state", encoded(tau).state)])
 
     def batch(self, step: int, batch_size: int, seed: int) -> list[Example]:
         """Training batch number ``step``: a family per example by ``cfg.family_weights``,
         then a (demo, tau0) pair uniform over that family's demo steps (relays of at most
         :meth:`.TabletopTaskConfig.relay_hops_at` hops), a ratio from
         ``cfg.ratios`` and delta in [0, r); a pure function of (seed, step)."""
-        data = self.data
-        demos = data.demos
+        data, scope = self.data, repr(self.cfg)
+        demos = data.info
         rng = np.random.default_rng((TRAIN_STREAM, seed, step))
         h = self.cfg.relay_hops_at(step)
         pools = [data.family_rows(f, h) for f in range(len(data.by_family))]
@@ -340,7 +339,7 @@ class Tabletop:
             delta = int(rng.integers(r))
             out.append(self.example_from_demo(demos[d], tau0, r, delta,
                                               lambda t, d=d: self._demo_encoded(d, t),
-                                              self._demo_hops(d), self._demo_targets(d)))
+                                              data.hops(self, d), data.targets(d), data.keeper(scope, d)))
         return out
 
     def sample(self, n: int, seed: int) -> list[Example]:
