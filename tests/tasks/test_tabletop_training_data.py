@@ -10,7 +10,6 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 
 from unildr_lab.checkpoint import save_tensors
-
 from unildr_lab.tasks.tabletop import Tabletop
 from unildr_lab.tasks.tabletop import training_data as td
 
@@ -111,12 +110,13 @@ def test_a_run_that_reads_an_entry_runs_no_expert(cache, monkeypatch):
 
     def no_expert(*a, **k):
         raise AssertionError("the demos were made although the entry lists them")
+    expert = td.make_demos
     monkeypatch.setattr(td, "make_demos", no_expert)
     task = Tabletop(**TINY)
     assert task.data.source == "cache" and _same(_batches(task), reference)
     with pytest.raises(AssertionError, match="were made"):
-        task.data.demos                                                  # scenes: made on demand
-    monkeypatch.undo()
+        _ = task.data.demos                                              # scenes: made on demand
+    monkeypatch.setattr(td, "make_demos", expert)
     assert [td.DemoInfo.of(d).row() for d in task.data.demos] == [i.row() for i in task.data.info]
 
 
@@ -132,7 +132,7 @@ def test_demos_made_later_are_checked_against_the_entrys_table(cache):
     task = Tabletop(**TINY)
     assert task.data.source == "cache" and task.data.info[0].seed == rows[0][2]
     with pytest.raises(ValueError, match="not the ones the frame cache entry lists"):
-        task.data.demos
+        _ = task.data.demos
 
 
 def test_kept_example_parts_are_the_parts_made_again(cache, monkeypatch):
