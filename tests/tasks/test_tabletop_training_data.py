@@ -131,8 +131,9 @@ def test_demos_made_later_are_checked_against_the_entrys_table(cache):
     td._SHARED.clear()
     task = Tabletop(**TINY)
     assert task.data.source == "cache" and task.data.info[0].seed == rows[0][2]
-    with pytest.raises(ValueError, match="not the ones the frame cache entry lists"):
-        _ = task.data.demos
+    for _ in range(2):                                                   # and again: never kept
+        with pytest.raises(ValueError, match="not the ones the frame cache entry lists"):
+            _ = task.data.demos
 
 
 def test_kept_example_parts_are_the_parts_made_again(cache, monkeypatch):

@@ -157,12 +157,13 @@ class TrainingData:
         first use: a run that read its frames from the cache never needs them."""
         if self._demos is None:
             c = self.cfg
-            self._demos = [d for f in c.families
-                           for d in make_demos(f, c.demos(f), c.demo_seed, self.sim_config, c.demo_noise)
-                           if d.success]
-            if self.info is not None and [DemoInfo.of(d).row() for d in self._demos] \
-                    != [i.row() for i in self.info]:
+            demos = [d for f in c.families
+                     for d in make_demos(f, c.demos(f), c.demo_seed, self.sim_config, c.demo_noise)
+                     if d.success]
+            listed = None if self.info is None else [i.row() for i in self.info]
+            if listed is not None and [DemoInfo.of(d).row() for d in demos] != listed:
                 raise ValueError("the demos made now are not the ones the frame cache entry lists")
+            self._demos = demos
         return self._demos
 
     @classmethod
