@@ -137,6 +137,12 @@ def test_demos_made_later_are_checked_against_the_entrys_table(cache):
 
 
 def test_kept_example_parts_are_the_parts_made_again(cache, monkeypatch):
+    # a part is made once per demo, key and config, then the same object
+    data, made_now = _fresh().data, []
+    keep = data.keeper("config a", 0)
+    first = keep(("x", 0), lambda: made_now.append(1) or object())
+    assert keep(("x", 0), lambda: made_now.append(1) or object()) is first and made_now == [1]
+    assert data.keeper("config b", 0)(("x", 0), object) is not first
     kept = _batches(_fresh()) + _batches(_fresh())      # the second task reads them from memory
     monkeypatch.setattr(td.TrainingData, "keeper", lambda self, scope, d: lambda what, make: make())
     made = _batches(_fresh()) + _batches(_fresh())
