@@ -375,9 +375,10 @@ class Tabletop:
                     diffusion_samples=2, diffusion_warmup=1 / 3, latent_temperature=0.0)
 
     def train_preset(self) -> dict:
-        """TrainConfig fields of this toy, shared by every variant. 4000 steps: a seed that
-        leaves the relay look-up's plateau late is still on it at 3000 (docs/tabletop.md)."""
-        return dict(steps=4000, batch_size=32, lr=3e-3)
+        """TrainConfig fields of this toy, shared by every variant. 3000 steps: the relay-heavy
+        mix leaves the look-up's plateau by then, and the whole ``reproduce`` needs the budget
+        (docs/tabletop.md, run time)."""
+        return dict(steps=3000, batch_size=32, lr=3e-3)
 
     # --- evaluation ----------------------------------------------------------------------
     def eval_episodes(self, n: int, data_seed: int) -> tuple[list[int], list[str]]:
