@@ -125,19 +125,24 @@ def test_the_tabletop_headline_states_the_gap_and_its_verdict_from_the_rows():
     assert "`direct` is +27 ± 22 points" in text and "does not hold yet" in text
 
 
-def test_committed_results_are_the_merge_of_their_parts(tmp_path):
-    """figures/results.json is what `reproduce --merge` makes of figures/parts/*/results.json
-    (the command its meta names), so the joined table hides no edit of either half."""
-    from unildr_lab.analyses import merge
+def test_committed_results_are_the_whole_plan():
+    """figures/results.json holds the full plan (every toy, analysis and seed, the full evaluation
+    sizes): an intact row for each task x variant x seed, each from a commit its meta names, and
+    at least one row per run the invocation(s) say they made, so no run is missing or extra."""
+    from unildr_lab.reproduce import FULL
 
     committed = json.loads((ROOT / "figures" / "results.json").read_text())
-    if "parts" not in committed["meta"]:
-        pytest.skip("figures/results.json is a single invocation's")
-    sources = committed["meta"]["command"].split("--merge ")[1].split(" --out")[0].split()
-    again = merge([ROOT / s for s in sources], tmp_path)
-    assert again["rows"] == committed["rows"]
-    assert {k: v for k, v in again["meta"].items() if k != "command"} == {
-        k: v for k, v in committed["meta"].items() if k != "command"}
+    meta, rows = committed["meta"], committed["rows"]
+    plan = meta["plan"]
+    assert plan["tasks"] == list(FULL.tasks) and plan["seeds"] == list(FULL.seeds)
+    assert plan["analyses"] == list(FULL.analyses) and plan["eval_n"] == FULL.eval_n
+    assert plan["steps"] is None, "the committed rows are of the presets, not of shortened runs"
+    intact = {(r["task"], r["variant"], r["seed"]) for r in rows if r["intervention"] == "intact"}
+    want = {(t, v, s) for t in FULL.tasks for v in FULL.variants(t) for s in FULL.seeds}
+    assert intact == want
+    assert {r["commit"] for r in rows} <= {m["commit"] for m in parts(meta)}
+    runs = {(r["task"], r["run"], r["seed"]) for r in rows}
+    assert len(runs) == meta["runs_total"] == sum(m["runs_total"] for m in parts(meta))
 
 
 def test_committed_results_files_are_rendered_from_results_json():
