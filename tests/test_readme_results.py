@@ -133,10 +133,9 @@ def test_committed_results_are_the_whole_plan():
 
     committed = json.loads((ROOT / "figures" / "results.json").read_text())
     meta, rows = committed["meta"], committed["rows"]
-    plan = meta["plan"]
-    assert plan["tasks"] == list(FULL.tasks) and plan["seeds"] == list(FULL.seeds)
-    assert plan["analyses"] == list(FULL.analyses) and plan["eval_n"] == FULL.eval_n
-    assert plan["steps"] is None, "the committed rows are of the presets, not of shortened runs"
+    full = {"tasks": list(FULL.tasks), "seeds": list(FULL.seeds), "analyses": list(FULL.analyses),
+            "steps": FULL.steps, "eval_n": FULL.eval_n}      # as reproduce writes a plan
+    assert meta["plan"] == full, "the committed rows are not the full plan at the presets"
     intact = {(r["task"], r["variant"], r["seed"]) for r in rows if r["intervention"] == "intact"}
     want = {(t, v, s) for t in FULL.tasks for v in FULL.variants(t) for s in FULL.seeds}
     assert intact == want
